@@ -1,0 +1,222 @@
+"""Policy evaluation: the linear systems of a fixed policy, solved exactly or iteratively.
+
+For a policy ``pi`` let ``P_pi[s, s'] = sum_a pi(a|s) T(s'|s,a)`` with the rows of terminal
+states set to zero (they absorb with value 0). Everything here is one of two linear systems:
+
+* forward (Bellman evaluation): ``X = B + gamma P_pi X``, so ``X = (I - gamma P_pi)^{-1} B``.
+  With ``B = phi`` it gives the feature expectations ``mu^{pi, s}``; with ``B = r_pi`` values.
+* transposed (flow of mass): ``Y = b + gamma P_pi^T Y``: discounted occupancies from a start
+  distribution, and the adjoint system of soft value iteration's implicit gradient.
+
+``method="dense"`` builds ``P_pi`` ``(..., S, S)`` and calls ``torch.linalg.solve``: exact and
+fast for small ``S``. ``method="iterative"`` runs the Neumann series with only
+:meth:`TabularMDP.expect_next` / :meth:`TabularMDP.push_forward`, never an ``(S, S)`` matrix: the
+choice for large or sparse MDPs. ``"auto"`` picks dense for dense MDPs with ``S <= 2048``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+
+from .mdp import TabularMDP, Tensor
+
+DENSE_LIMIT = 2048
+
+
+class ConvergenceError(RuntimeError):
+    """An iterative solver did not reach its tolerance within its iteration budget."""
+
+
+def default_tol(dtype: torch.dtype) -> float:
+    """Relative tolerance that a fixed-point iteration can reach in ``dtype``."""
+    return 1e-12 if dtype == torch.float64 else 1e-6
+
+
+def _pick(mdp: TabularMDP, method: str) -> str:
+    if method not in ("auto", "dense", "iterative"):
+        raise ValueError(f"method: expected 'auto', 'dense' or 'iterative', got {method!r}")
+    if method == "auto":
+        return "dense" if (not mdp.is_sparse and mdp.num_states <= DENSE_LIMIT) else "iterative"
+    return method
+
+
+def _max_iter(gamma: float, tol: float) -> int:
+    # The Neumann series error shrinks by gamma per step; add slack for the start-up transient.
+    if gamma == 0.0:
+        return 2
+    return int(math.ceil(math.log(tol) / math.log(gamma))) + 100
+
+
+def _report(msg: str, on_nonconvergence: str) -> None:
+    if on_nonconvergence == "raise":
+        raise ConvergenceError(msg)
+    if on_nonconvergence == "warn":
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+    elif on_nonconvergence != "ignore":
+        raise ValueError(f"on_nonconvergence: expected 'raise', 'warn' or 'ignore', got {on_nonconvergence!r}")
+
+
+def _converged(new: Tensor, old: Tensor, tol: float) -> bool:
+    step = (new - old).abs().amax()
+    scale = new.abs().amax().clamp_min(1.0)
+    return bool(step <= tol * scale)
+
+
+def solve_forward(
+    mdp: TabularMDP,
+    policy: Tensor,
+    rhs: Tensor,
+    *,
+    method: str = "auto",
+    tol: float | None = None,
+    max_iter: int | None = None,
+    on_nonconvergence: str = "raise",
+) -> Tensor:
+    """Solve ``X = rhs + gamma P_pi X``.
+
+    Args:
+        policy: ``(..., S, A)``.
+        rhs: ``(..., S, k)`` (broadcast against the policy's batch shape).
+
+    Returns:
+        ``(..., S, k)``.
+    """
+    gamma = mdp.gamma
+    if _pick(mdp, method) == "dense":
+        P = mdp.policy_matrix(policy)  # (..., S, S)
+        eye = torch.eye(mdp.num_states, dtype=P.dtype, device=P.device)
+        batch = torch.broadcast_shapes(P.shape[:-2], rhs.shape[:-2])
+        M = (eye - gamma * P).expand(*batch, *P.shape[-2:])
+        return torch.linalg.solve(M, rhs.expand(*batch, *rhs.shape[-2:]))
+    tol = default_tol(rhs.dtype) if tol is None else tol
+    max_iter = _max_iter(gamma, tol) if max_iter is None else max_iter
+    weight = policy * mdp.nonterminal[:, None]  # (..., S, A)
+    X = rhs
+    for _ in range(max_iter):
+        nxt = mdp.expect_next(X.transpose(-1, -2))  # (..., k, S, A)
+        new = rhs + gamma * (nxt * weight.unsqueeze(-3)).sum(-1).transpose(-1, -2)
+        if _converged(new, X, tol):
+            return new
+        X = new
+    _report(f"policy evaluation did not converge to tol={tol} within max_iter={max_iter} iterations", on_nonconvergence)
+    return X
+
+
+def solve_transposed(
+    mdp: TabularMDP,
+    policy: Tensor,
+    rhs: Tensor,
+    *,
+    method: str = "auto",
+    tol: float | None = None,
+    max_iter: int | None = None,
+    on_nonconvergence: str = "raise",
+) -> Tensor:
+    """Solve ``Y = rhs + gamma P_pi^T Y`` (mass flowing forward under ``pi``).
+
+    Args:
+        policy: ``(..., S, A)``.
+        rhs: ``(..., S)``.
+
+    Returns:
+        ``(..., S)``.
+    """
+    gamma = mdp.gamma
+    if _pick(mdp, method) == "dense":
+        P = mdp.policy_matrix(policy)
+        eye = torch.eye(mdp.num_states, dtype=P.dtype, device=P.device)
+        batch = torch.broadcast_shapes(P.shape[:-2], rhs.shape[:-1])
+        M = (eye - gamma * P).transpose(-1, -2).expand(*batch, *P.shape[-2:])
+        return torch.linalg.solve(M, rhs.expand(*batch, rhs.shape[-1]).unsqueeze(-1)).squeeze(-1)
+    tol = default_tol(rhs.dtype) if tol is None else tol
+    max_iter = _max_iter(gamma, tol) if max_iter is None else max_iter
+    weight = policy * mdp.nonterminal[:, None]
+    Y = rhs
+    for _ in range(max_iter):
+        new = rhs + gamma * mdp.push_forward(weight * Y.unsqueeze(-1))
+        if _converged(new, Y, tol):
+            return new
+        Y = new
+    _report(f"occupancy solve did not converge to tol={tol} within max_iter={max_iter} iterations", on_nonconvergence)
+    return Y
+
+
+def feature_expectations(mdp: TabularMDP, policy: Tensor, *, method: str = "auto", tol: float | None = None) -> Tensor:
+    """Exact discounted feature expectations ``mu^{pi, s}`` for every start state at once.
+
+    ``mu^{pi, s} = phi(s) + gamma sum_a pi(a|s) sum_s' T(s'|s,a) mu^{pi, s'}`` (terminal: 0).
+
+    Args:
+        policy: ``(..., S, A)``.
+
+    Returns:
+        ``(..., S, d)``.
+    """
+    return solve_forward(mdp, policy, mdp.features_masked, method=method, tol=tol)
+
+
+def policy_reward(mdp: TabularMDP, policy: Tensor, reward: Tensor, *, state_action: bool = False) -> Tensor:
+    """Expected one-step reward ``r_pi(s)`` of ``pi`` with terminal states masked.
+
+    Args:
+        policy: ``(..., S, A)``.
+        reward: ``(..., S)``, or ``(..., S, A)`` when ``state_action``.
+
+    Returns:
+        ``(..., S)``.
+    """
+    r = (policy * reward).sum(-1) if state_action else reward
+    return r * mdp.nonterminal
+
+
+def policy_value(
+    mdp: TabularMDP, policy: Tensor, reward: Tensor, *, state_action: bool = False, method: str = "auto"
+) -> Tensor:
+    """Plain (not soft) state values ``V^{pi, s}`` of ``pi`` under ``reward``, every start state.
+
+    Args:
+        policy: ``(..., S, A)``.
+        reward: ``(..., S)`` or ``(..., S, A)`` with ``state_action=True``.
+
+    Returns:
+        ``(..., S)``.
+    """
+    r = policy_reward(mdp, policy, reward, state_action=state_action)
+    return solve_forward(mdp, policy, r.unsqueeze(-1), method=method).squeeze(-1)
+
+
+def state_occupancies(mdp: TabularMDP, policy: Tensor) -> Tensor:
+    """Discounted state occupancies ``rho^{pi, s}(s') = sum_tau gamma^tau P(s_tau = s' | s_0 = s)``.
+
+    Terminal states get occupancy 0 (they carry no reward), so ``V^{pi, s} = rho^{pi, s} @ r`` and
+    ``mu^{pi, s} = rho^{pi, s} @ phi``. Dense: ``(..., S, S)`` memory.
+
+    Args:
+        policy: ``(..., S, A)``.
+
+    Returns:
+        ``(..., S, S')``, row ``s`` the occupancy from start state ``s``.
+    """
+    eye = torch.eye(mdp.num_states, dtype=policy.dtype, device=policy.device)
+    N = solve_forward(mdp, policy, eye * mdp.nonterminal[:, None], method="dense")
+    return N * mdp.nonterminal
+
+
+def occupancy_from(
+    mdp: TabularMDP, policy: Tensor, start: Tensor, *, method: str = "auto", tol: float | None = None
+) -> Tensor:
+    """Discounted state occupancy ``sum_s start(s) rho^{pi, s}`` from a start distribution.
+
+    Scales to large ``S`` (no ``(S, S)`` matrix with ``method="iterative"``).
+
+    Args:
+        policy: ``(..., S, A)``.
+        start: ``(..., S)`` start weights (a distribution, or a one-hot start state).
+
+    Returns:
+        ``(..., S)``.
+    """
+    return solve_transposed(mdp, policy, start * mdp.nonterminal, method=method, tol=tol) * mdp.nonterminal

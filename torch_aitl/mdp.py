@@ -1,0 +1,304 @@
+"""The tabular MDP container: validated arrays, and the two transition primitives everything uses.
+
+Conventions, said once here and kept everywhere:
+
+* ``transitions[s, a, s']`` is ``T(s' | s, a)``: shape ``(S, A, S')``, rows over ``s'`` sum to 1.
+* ``features[s]`` is ``phi(s)``: shape ``(S, d)``.
+* ``terminal[s]`` marks absorbing states with value 0 and no feature or reward contribution.
+  Their features are masked (``features_masked``), so a terminal state contributes nothing
+  whatever numbers the caller put there.
+
+Transitions come in one of two forms:
+
+* dense: one ``(S, A, S)`` tensor;
+* sparse successors: ``next_states (S, A, K)`` (long) and ``next_probs (S, A, K)``, for each
+  ``(s, a)`` the K possible next states and their probabilities (pad with probability 0).
+  The dense ``(S, A, S)`` tensor is never built from this form.
+
+Planning and evaluation code only touches transitions through :meth:`TabularMDP.expect_next`
+(``sum_s' T(s'|s,a) V(s')``) and :meth:`TabularMDP.push_forward` (``sum_{s,a} d(s,a) T(s'|s,a)``),
+so both forms go through one code path.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+Tensor = torch.Tensor
+
+
+def as_tensor(x: Any, name: str, *, dtype: torch.dtype | None = None, device=None) -> Tensor:
+    """Convert ``x`` (tensor, numpy array or nested list) to a tensor, naming ``name`` on failure."""
+    if isinstance(x, Tensor):
+        t = x
+    else:
+        try:
+            t = torch.as_tensor(np.asarray(x))
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"{name}: expected a tensor or array, got {type(x).__name__} ({err})") from err
+    if dtype is not None or device is not None:
+        t = t.to(dtype=dtype if dtype is not None else t.dtype, device=device if device is not None else t.device)
+    return t
+
+
+def _check_probabilities(p: Tensor, name: str, *, atol: float) -> None:
+    if not torch.isfinite(p).all():
+        idx = tuple(torch.nonzero(~torch.isfinite(p))[0].tolist())
+        raise ValueError(f"{name}{list(idx)} is {p[idx].item()}: probabilities must be finite")
+    if (p < 0).any():
+        idx = tuple(torch.nonzero(p < 0)[0].tolist())
+        raise ValueError(f"{name}{list(idx)} is {p[idx].item():.6g}: probabilities must be >= 0")
+
+
+class TabularMDP:
+    """A finite MDP without its reward: ``(S, A, T, gamma, P0, phi)`` plus optional terminal states.
+
+    Args:
+        transitions: ``(S, A, S')`` with ``transitions[s, a, s'] = T(s' | s, a)``; or ``None``
+            when the sparse form ``next_states`` / ``next_probs`` is given instead.
+        features: ``(S, d)`` state features ``phi(s)``.
+        gamma: discount in ``[0, 1)``.
+        initial: ``(S,)`` start distribution ``P0``.
+        terminal: optional boolean ``(S,)`` mask of absorbing zero-value states.
+        next_states: ``(S, A, K)`` integer successor indices (sparse form).
+        next_probs: ``(S, A, K)`` successor probabilities (sparse form).
+        dtype: float dtype to store everything in (default: that of ``features`` if floating,
+            else ``torch.get_default_dtype()``).
+        device: device to store everything on (default: that of ``features``).
+
+    Raises:
+        ValueError: naming the field, for wrong shapes, invalid probabilities, rows of ``T``
+            that do not sum to 1 (naming ``(s, a)`` and the sum), non-finite features, gamma
+            outside ``[0, 1)``, or an initial distribution that is negative or does not sum to 1.
+    """
+
+    def __init__(
+        self,
+        transitions: Any = None,
+        features: Any = None,
+        gamma: float = 0.99,
+        initial: Any = None,
+        terminal: Any = None,
+        *,
+        next_states: Any = None,
+        next_probs: Any = None,
+        dtype: torch.dtype | None = None,
+        device: Any = None,
+        atol: float | None = None,
+    ) -> None:
+        if features is None:
+            raise ValueError("features: required, an (S, d) array of state features")
+        feats = as_tensor(features, "features", device=device)
+        if dtype is None:
+            dtype = feats.dtype if feats.is_floating_point() else torch.get_default_dtype()
+        if not dtype.is_floating_point:
+            raise TypeError(f"dtype: expected a floating dtype, got {dtype}")
+        device = feats.device if device is None else torch.device(device)
+        feats = feats.to(dtype=dtype, device=device)
+        if feats.dim() != 2:
+            raise ValueError(f"features: expected shape (S, d), got {tuple(feats.shape)}")
+        S, d = feats.shape
+        if S == 0 or d == 0:
+            raise ValueError(f"features: expected S >= 1 states and d >= 1 features, got shape {(S, d)}")
+        if not torch.isfinite(feats).all():
+            s, k = torch.nonzero(~torch.isfinite(feats))[0].tolist()
+            raise ValueError(f"features[{s}, {k}] is {feats[s, k].item()}: features must be finite (no NaN/inf)")
+        if atol is None:
+            atol = 1e-4 if dtype in (torch.float16, torch.bfloat16, torch.float32) else 1e-8
+
+        if (transitions is None) == (next_states is None):
+            raise ValueError(
+                "transitions: give exactly one of a dense (S, A, S) `transitions` tensor or the sparse pair "
+                "`next_states` / `next_probs` (each (S, A, K))"
+            )
+        if transitions is not None:
+            T = as_tensor(transitions, "transitions", dtype=dtype, device=device)
+            if T.dim() != 3 or T.shape[0] != S or T.shape[2] != S:
+                raise ValueError(
+                    f"transitions: expected shape (S, A, S) = ({S}, A, {S}) to match features' S = {S}, "
+                    f"got {tuple(T.shape)}"
+                )
+            _check_probabilities(T, "transitions", atol=atol)
+            row_sums = T.sum(-1)
+            self.transitions: Tensor | None = T
+            self.next_states: Tensor | None = None
+            self.next_probs: Tensor | None = None
+        else:
+            if next_probs is None:
+                raise ValueError("next_probs: required with next_states, shape (S, A, K)")
+            idx = as_tensor(next_states, "next_states", device=device)
+            if idx.is_floating_point() or idx.dtype == torch.bool:
+                raise TypeError(f"next_states: expected an integer tensor, got {idx.dtype}")
+            idx = idx.long()
+            P = as_tensor(next_probs, "next_probs", dtype=dtype, device=device)
+            if idx.dim() != 3 or idx.shape[0] != S:
+                raise ValueError(f"next_states: expected shape (S, A, K) with S = {S}, got {tuple(idx.shape)}")
+            if P.shape != idx.shape:
+                raise ValueError(
+                    f"next_probs: expected the shape of next_states {tuple(idx.shape)}, got {tuple(P.shape)}"
+                )
+            if idx.numel() and (idx.min() < 0 or idx.max() >= S):
+                raise ValueError(f"next_states: indices must lie in [0, {S}), got range [{idx.min()}, {idx.max()}]")
+            _check_probabilities(P, "next_probs", atol=atol)
+            row_sums = P.sum(-1)
+            self.transitions = None
+            self.next_states = idx
+            self.next_probs = P
+        bad = (row_sums - 1).abs() > atol
+        if bad.any():
+            s, a = torch.nonzero(bad)[0].tolist()
+            field = "transitions" if transitions is not None else "next_probs"
+            raise ValueError(f"{field}[{s}, {a}] sums to {row_sums[s, a].item():.6g}, expected 1")
+        self.num_actions = int(row_sums.shape[1])
+        if self.num_actions == 0:
+            raise ValueError("transitions: expected at least one action, got A = 0")
+
+        try:
+            gamma = float(gamma)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"gamma: expected a number in [0, 1), got {gamma!r}") from err
+        if not (0.0 <= gamma < 1.0):
+            raise ValueError(f"gamma: expected a discount in [0, 1), got {gamma}")
+
+        if initial is None:
+            raise ValueError(f"initial: required, an ({S},) start distribution")
+        p0 = as_tensor(initial, "initial", dtype=dtype, device=device)
+        if p0.shape != (S,):
+            raise ValueError(f"initial: expected shape ({S},), got {tuple(p0.shape)}")
+        if not torch.isfinite(p0).all() or (p0 < 0).any():
+            raise ValueError("initial: start probabilities must be finite and >= 0")
+        if abs(p0.sum().item() - 1.0) > atol:
+            raise ValueError(f"initial: sums to {p0.sum().item():.6g}, expected 1")
+
+        if terminal is None:
+            term = torch.zeros(S, dtype=torch.bool, device=device)
+        else:
+            term = as_tensor(terminal, "terminal", device=device)
+            if term.shape != (S,):
+                raise ValueError(f"terminal: expected a boolean mask of shape ({S},), got {tuple(term.shape)}")
+            if term.dtype != torch.bool:
+                if not ((term == 0) | (term == 1)).all():
+                    raise ValueError("terminal: expected a boolean mask (values 0/1 or True/False)")
+                term = term.bool()
+
+        self.features = feats
+        self.gamma = gamma
+        self.initial = p0
+        self.terminal = term
+        self.nonterminal = (~term).to(dtype)
+        self.features_masked = feats * self.nonterminal[:, None]
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def num_states(self) -> int:
+        return int(self.features.shape[0])
+
+    @property
+    def num_features(self) -> int:
+        return int(self.features.shape[1])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.features.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.features.device
+
+    @property
+    def is_sparse(self) -> bool:
+        return self.transitions is None
+
+    def __repr__(self) -> str:
+        form = f"sparse K={self.next_states.shape[-1]}" if self.is_sparse else "dense"
+        return (
+            f"TabularMDP(S={self.num_states}, A={self.num_actions}, d={self.num_features}, gamma={self.gamma}, "
+            f"terminal={int(self.terminal.sum())}, {form}, dtype={self.dtype}, device={self.device})"
+        )
+
+    def to(self, dtype: torch.dtype | None = None, device: Any = None) -> "TabularMDP":
+        """A copy in another dtype and/or on another device."""
+        kw: dict[str, Any] = dict(dtype=dtype or self.dtype, device=device or self.device)
+        if self.is_sparse:
+            return TabularMDP(
+                None, self.features, self.gamma, self.initial, self.terminal,
+                next_states=self.next_states, next_probs=self.next_probs, **kw,
+            )
+        return TabularMDP(self.transitions, self.features, self.gamma, self.initial, self.terminal, **kw)
+
+    def with_initial(self, initial: Any) -> "TabularMDP":
+        """The same MDP with another start distribution ``(S,)``."""
+        new = object.__new__(TabularMDP)
+        new.__dict__.update(self.__dict__)
+        p0 = as_tensor(initial, "initial", dtype=self.dtype, device=self.device)
+        if p0.shape != (self.num_states,) or (p0 < 0).any() or abs(p0.sum().item() - 1) > 1e-6:
+            raise ValueError(f"initial: expected a ({self.num_states},) probability vector")
+        new.initial = p0
+        return new
+
+    # ------------------------------------------------------------ primitives
+    def expect_next(self, values: Tensor) -> Tensor:
+        """``sum_s' T(s'|s,a) values[..., s']`` for every ``(s, a)``.
+
+        Args:
+            values: ``(..., S)``.
+
+        Returns:
+            ``(..., S, A)``.
+        """
+        if self.transitions is not None:
+            S, A = self.num_states, self.num_actions
+            flat = values.reshape(-1, S)  # (B, S)
+            out = flat @ self.transitions.reshape(S * A, S).T  # (B, S*A)
+            return out.reshape(*values.shape[:-1], S, A)
+        return (values[..., self.next_states] * self.next_probs).sum(-1)
+
+    def push_forward(self, mass: Tensor) -> Tensor:
+        """``sum_{s,a} mass[..., s, a] T(s'|s,a)``: where state-action mass goes next.
+
+        Args:
+            mass: ``(..., S, A)``.
+
+        Returns:
+            ``(..., S')``.
+        """
+        S, A = self.num_states, self.num_actions
+        if self.transitions is not None:
+            flat = mass.reshape(-1, S * A)
+            return (flat @ self.transitions.reshape(S * A, S)).reshape(*mass.shape[:-2], S)
+        batch = mass.shape[:-2]
+        contrib = (mass[..., None] * self.next_probs).reshape(*batch, -1)  # (..., S*A*K)
+        out = torch.zeros(*batch, S, dtype=contrib.dtype, device=contrib.device)
+        index = self.next_states.reshape(-1).expand(*batch, -1)
+        return out.scatter_add_(-1, index, contrib)
+
+    def policy_matrix(self, policy: Tensor) -> Tensor:
+        """Dense ``P_pi[s, s'] = sum_a pi(a|s) T(s'|s,a)`` with terminal rows zeroed.
+
+        Only for small MDPs (it is ``(..., S, S)``). Args: policy ``(..., S, A)``.
+        """
+        S = self.num_states
+        if self.transitions is not None:
+            P = torch.einsum("...sa,sat->...st", policy, self.transitions)
+        else:
+            P = torch.zeros(*policy.shape[:-2], S, S, dtype=policy.dtype, device=policy.device)
+            contrib = policy[..., None] * self.next_probs  # (..., S, A, K)
+            index = self.next_states.expand(*policy.shape[:-2], -1, -1, -1)
+            P = P.scatter_add_(-1, index.reshape(*policy.shape[:-2], S, -1), contrib.reshape(*policy.shape[:-2], S, -1))
+        return P * self.nonterminal[:, None]
+
+    def dense_transitions(self) -> Tensor:
+        """The ``(S, A, S)`` transition tensor (built from the sparse form if needed; small MDPs only)."""
+        if self.transitions is not None:
+            return self.transitions
+        S, A = self.num_states, self.num_actions
+        T = torch.zeros(S, A, S, dtype=self.dtype, device=self.device)
+        return T.scatter_add_(-1, self.next_states, self.next_probs)
+
+    def is_deterministic(self) -> bool:
+        """Whether every ``(s, a)`` has a single successor with probability 1."""
+        probs = self.transitions if self.transitions is not None else self.next_probs
+        return bool((probs.amax(-1) > 1 - 1e-9).all())
