@@ -1,0 +1,246 @@
+"""The teaching experiment (paper section 6.2): world -> target -> learner <- teacher, all runs batched.
+
+:func:`build_experiment` turns a plain config (the Hydra config of ``train.py``, or a dict) into
+an :class:`Experiment`; :meth:`Experiment.run` runs ``steps`` rounds of Algorithm 1 for every run
+at once and returns a :class:`History` of per-(step, run) metrics. ``train.py`` adds the logging.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import torch
+
+from .demonstrations import discounted_feature_counts, sample_trajectories
+from .envs.car_world import CarWorld, make_car_world
+from .learners import SequentialMCEIRL, batch_mce_irl
+from .targets import TeachingTarget, make_target
+from .teachers import RunStreams, Teacher, TeachingContext, make_teacher
+
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+@dataclass
+class Probes:
+    """Which tasks and features the metrics follow (Fig. 2b and 2c).
+
+    ``mu_tasks``: tasks ``k`` for ``mu_dist_T{k} = ||mu^{pi_t, s_k} - mu^{pi*, s_k}||``;
+    ``feature_gaps``: feature name -> task for ``mu_gap_{name} = |mu^{pi_t,s_k}[f] - mu^{pi*,s_k}[f]|``.
+    """
+
+    mu_tasks: tuple[int, ...] = (4, 7)
+    feature_gaps: Mapping[str, int] = field(default_factory=lambda: {"grass": 4, "HOV": 7})
+
+
+@dataclass
+class History:
+    """Metrics of every run: ``metrics[name]`` is ``(T + 1, R)`` (row 0: before any demonstration);
+    ``tasks`` is ``(T + 1, R)`` with the task picked at step t (-1 at step 0)."""
+
+    metrics: dict[str, list[Tensor]]
+    tasks: list[Tensor]
+    extras: dict[str, list[Tensor]]
+
+    def stacked(self) -> dict[str, Tensor]:
+        out = {k: torch.stack(v) for k, v in self.metrics.items()}
+        out["task"] = torch.stack(self.tasks)
+        return out
+
+
+class Experiment:
+    """Sequential MCE-IRL taught by one teacher, ``R`` runs batched.
+
+    Attributes: ``world``, ``target``, ``learner`` (:class:`SequentialMCEIRL`), ``teacher``,
+    ``steps``, ``probes``, ``t`` (demonstrations given so far).
+    """
+
+    def __init__(self, world: CarWorld, target: TeachingTarget, learner: SequentialMCEIRL, teacher: Teacher,
+                 steps: int, probes: Probes, run_ids: list[int]) -> None:
+        self.world, self.target, self.learner, self.teacher = world, target, learner, teacher
+        self.steps, self.probes, self.run_ids = steps, probes, run_ids
+        self.t = 0
+        self.init_tasks: list[int] = []
+        self.last_choice = None
+        names = world.feature_names
+        for f in probes.feature_gaps:
+            if f not in names:
+                raise ValueError(f"metrics.feature_gaps: unknown feature {f!r}; expected one of {names}")
+        for k in list(probes.mu_tasks) + list(probes.feature_gaps.values()):
+            if not 0 <= k < world.num_lanes:
+                raise ValueError(f"metrics: unknown task index {k}; expected 0..{world.num_lanes - 1}")
+
+    @property
+    def runs(self) -> int:
+        return len(self.run_ids)
+
+    @property
+    def columns(self) -> list[str]:
+        """Metric columns of :meth:`step`'s rows (``task`` aside), in a fixed order."""
+        return list(self.metrics()) + ["eta"] + list(self.teacher.extra_names)
+
+    def metrics(self) -> dict[str, Tensor]:
+        """Current metrics, each ``(R,)``."""
+        mdp, tgt, st = self.world.mdp, self.target, self.learner.stats
+        out = {"lambda_dist": (self.learner.params - tgt.lam_star).norm(dim=-1)}
+        starts = self.world.start_states
+        for k in self.probes.mu_tasks:
+            s = starts[k]
+            out[f"mu_dist_T{k}"] = (st.mu[:, s] - tgt.mu_star[s]).norm(dim=-1)
+        for f, k in self.probes.feature_gaps.items():
+            s, j = starts[k], self.world.feature_names.index(f)
+            out[f"mu_gap_{f}"] = (st.mu[:, s, j] - tgt.mu_star[s, j]).abs()
+        out["value_gap"] = (tgt.expert_value - st.value) @ mdp.initial
+        return out
+
+    def step(self) -> dict[str, Tensor]:
+        """Give one demonstration to every run and update; returns this step's metrics and choices."""
+        self.t += 1
+        choice = self.teacher.choose(self.learner, self.t)
+        eta = self.learner.eta_t()
+        self.learner.step(choice.starts, choice.mu_xi)
+        self.last_choice = choice
+        out = self.metrics()
+        out["task"] = self.world.task_of(choice.starts)
+        out["eta"] = torch.full((self.runs,), eta, dtype=self.world.mdp.dtype)
+        out.update(choice.extras)
+        return out
+
+    def run(self, callback: Callable[[int, dict[str, Tensor]], None] | None = None) -> History:
+        """Run the remaining steps. ``callback(t, row)`` sees step 0 (initial) and every step."""
+        hist = History({}, [], {})
+
+        def record(t, row):
+            for k, v in row.items():
+                if k == "task":
+                    hist.tasks.append(v)
+                elif k in ("lambda_dist", "value_gap") or k.startswith(("mu_dist_", "mu_gap_")):
+                    hist.metrics.setdefault(k, []).append(v)
+                else:
+                    hist.extras.setdefault(k, []).append(v)
+            if callback is not None:
+                callback(t, row)
+
+        if self.t == 0:
+            row = self.metrics()
+            row["task"] = torch.full((self.runs,), -1, dtype=torch.long)
+            record(0, row)
+        while self.t < self.steps:
+            row = self.step()
+            record(self.t, row)
+        return hist
+
+    def summary(self) -> dict[str, Any]:
+        """The output policy's quality: Algorithm 3 (``lambda_avg``) for agnostic, else ``pi_{T+1}``."""
+        averaged = self.teacher.name == "agnostic"
+        mdp, tgt = self.world.mdp, self.target
+        from .evaluation import policy_value
+
+        pol = self.learner.output_policy(averaged)
+        value = policy_value(mdp, pol, tgt.true_reward) @ mdp.initial
+        lam = self.learner.averaged_params() if averaged else self.learner.params
+        return {
+            "output": "lambda_avg (Algorithm 3)" if averaged else "pi_{T+1} (Algorithm 4)",
+            "output_value_gap_mean": float((tgt.expert_value @ mdp.initial - value).mean()),
+            "output_lambda_dist_mean": float((lam - tgt.lam_star).norm(dim=-1).mean()),
+            "final_lambda_dist_mean": float((self.learner.params - tgt.lam_star).norm(dim=-1).mean()),
+        }
+
+
+def _get(cfg: Mapping, key: str, default=None):
+    cur: Any = cfg
+    for part in key.split("."):
+        if cur is None or part not in cur:
+            return default
+        cur = cur[part]
+    return cur
+
+
+def build_world(cfg: Mapping, dtype: torch.dtype, device: str) -> CarWorld:
+    env = _get(cfg, "env", {}) or {}
+    name = env.get("name", "car")
+    if name != "car":
+        raise ValueError(f"env.name: unknown world {name!r}; expected 'car'")
+    lanes = env.get("lanes")
+    return make_car_world(
+        seed=int(env.get("layout_seed", 0)), lanes=lanes, rows=int(env.get("rows", 10)),
+        gamma=float(env.get("gamma", 0.99)), slip=float(env.get("slip", 0.0)),
+        normalize_weights=bool(env.get("normalize_weights", True)), weights=env.get("weights"),
+        dtype=dtype, device=device,
+    )
+
+
+def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, runs: int, lr: float, iters: int,
+                       radius: float, demos_per_task: int = 0, streams: RunStreams | None = None) -> torch.Tensor:
+    """``lambda_1 (R, d)``: batch MCE-IRL from 0 on the start states of ``init_tasks`` (NOTES.md, note 4).
+
+    ``demos_per_task = 0`` fits the expert's exact feature expectations there (same for every run);
+    ``> 0`` fits that many sampled expert demonstrations per task, drawn from each run's stream.
+    """
+    mdp = world.mdp
+    d = mdp.num_features
+    tasks = [int(k) for k in init_tasks]
+    for k in tasks:
+        if not 0 <= k < world.num_lanes:
+            raise ValueError(f"init_tasks: unknown task index {k}; expected 0..{world.num_lanes - 1}")
+    if not tasks:
+        return torch.zeros(runs, d, dtype=mdp.dtype, device=mdp.device)
+    starts = world.start_states[tasks]
+    if demos_per_task <= 0:
+        lam = batch_mce_irl(mdp, target.mu_expert[starts], starts, lr=lr, iters=iters, radius=radius)
+        return lam.expand(runs, -1).clone()
+    if streams is None:
+        raise ValueError("initial_parameters: sampled pre-training needs run streams")
+    H = world.horizon
+    u = streams.uniform(len(tasks) * demos_per_task, H, 2)  # (R, K*N, H, 2)
+    rep = starts.repeat_interleave(demos_per_task).repeat(runs)
+    demos = sample_trajectories(mdp, target.expert_policy, rep, horizon=H, uniforms=u.reshape(-1, H, 2))
+    mu = discounted_feature_counts(mdp, demos).reshape(runs, len(tasks), demos_per_task, d).mean(2)
+    return batch_mce_irl(mdp, mu, starts, lr=lr, iters=iters, radius=radius)
+
+
+def build_experiment(cfg: Mapping, run_ids: list[int] | None = None) -> Experiment:
+    """Build an :class:`Experiment` from a config mapping (see ``conf/config.yaml`` for the keys)."""
+    dtype_name = str(_get(cfg, "dtype", "float64"))
+    if dtype_name not in DTYPES:
+        raise ValueError(f"dtype: unknown {dtype_name!r}; expected one of {sorted(DTYPES)}")
+    dtype, device = DTYPES[dtype_name], str(_get(cfg, "device", "cpu"))
+    steps, runs, seed = int(_get(cfg, "steps", 300)), int(_get(cfg, "runs", 30)), int(_get(cfg, "seed", 0))
+    if steps <= 0:
+        raise ValueError(f"steps: expected a positive number of demonstrations, got {steps}")
+    if runs <= 0:
+        raise ValueError(f"runs: expected >= 1, got {runs}")
+    run_ids = list(range(runs)) if run_ids is None else list(run_ids)
+    world = build_world(cfg, dtype, device)
+    mdp = world.mdp
+
+    lcfg = _get(cfg, "learner", {}) or {}
+    eta, radius = float(lcfg.get("eta", 0.5)), float(lcfg.get("radius", 10 * mdp.num_features**0.5))
+    if eta <= 0:
+        raise ValueError(f"learner.eta: expected a positive learning rate, got {eta}")
+    if radius <= 0:
+        raise ValueError(f"learner.radius: expected > 0, got {radius}")
+    ecfg = _get(cfg, "expert", {}) or {}
+    target = make_target(
+        mdp, world.true_weights, expert=str(ecfg.get("kind", "soft")), scale=float(ecfg.get("scale", 10.0)),
+        radius=radius, fit_lr=float(ecfg.get("fit_lr", 0.5)), fit_iters=int(ecfg.get("fit_iters", 3000)),
+    )
+    streams = RunStreams(seed, run_ids, device=device)
+    icfg = lcfg.get("init", {}) or {}
+    lam1 = initial_parameters(
+        world, target, _get(cfg, "init_tasks", [0, 1, 2, 3]), runs=len(run_ids), lr=float(icfg.get("lr", 0.5)),
+        iters=int(icfg.get("iters", 300)), radius=radius, demos_per_task=int(icfg.get("demos_per_task", 0)),
+        streams=streams,
+    )
+    learner = SequentialMCEIRL(mdp, lam1, eta=eta, schedule=str(lcfg.get("schedule", "constant")), radius=radius,
+                               eval_reward=target.true_reward)
+    tcfg = dict(_get(cfg, "teacher", {}) or {})
+    name = str(tcfg.pop("name", "assistive"))
+    starts = torch.nonzero(mdp.initial > 0).squeeze(-1)
+    ctx = TeachingContext(mdp, target, starts, world.horizon, steps, streams)
+    teacher = make_teacher(name, ctx, **{k: v for k, v in tcfg.items()})
+    mcfg = _get(cfg, "metrics", {}) or {}
+    probes = Probes(tuple(mcfg.get("mu_tasks", (4, 7))), dict(mcfg.get("feature_gaps", {"grass": 4, "HOV": 7})))
+    exp = Experiment(world, target, learner, teacher, steps, probes, run_ids)
+    exp.init_tasks = [int(k) for k in _get(cfg, "init_tasks", [0, 1, 2, 3])]
+    return exp

@@ -1,0 +1,178 @@
+"""MCE-IRL learners with a linear reward ``R(s) = <lambda, phi(s)>``, batched over runs.
+
+* :func:`batch_mce_irl`: gradient ascent on the causal log-likelihood (paper eq. 1 and 3),
+  ``lambda <- Proj_Omega[lambda + eta (mu^Xi - mu^{pi_lambda})]``, used to pre-train a learner's
+  initial skills on a subset of tasks and to fit the teacher's target ``lambda*``.
+* :class:`SequentialMCEIRL`: Algorithm 2, the online projected-gradient learner
+  ``lambda_{t+1} = Proj_Omega[lambda_t - eta_t (mu^{pi_t, s_{t,0}} - mu^{xi_t})]``, holding
+  ``R`` independent runs as one ``(R, d)`` parameter tensor.
+
+Omega is the L2 ball of radius ``r``; :func:`project_ball` is the projection.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .evaluation import solve_forward
+from .mdp import TabularMDP, Tensor
+from .planning import soft_value_iteration
+
+SCHEDULES = ("constant", "inv_sqrt", "inv_t")
+
+
+def project_ball(lam: Tensor, radius: float) -> Tensor:
+    """Project each row of ``lam (..., d)`` onto ``{||x||_2 <= radius}``."""
+    norm = lam.norm(dim=-1, keepdim=True)
+    return lam * torch.clamp(radius / norm.clamp_min(1e-300), max=1.0)
+
+
+def learning_rate(schedule: str, eta: float, t: int) -> float:
+    """``eta_t`` at step ``t >= 1``: ``constant`` ``eta``, ``inv_sqrt`` ``eta / sqrt(t)``, ``inv_t`` ``eta / t``."""
+    if schedule == "constant":
+        return eta
+    if schedule == "inv_sqrt":
+        return eta / math.sqrt(t)
+    if schedule == "inv_t":
+        return eta / t
+    raise ValueError(f"learner.schedule: unknown {schedule!r}; expected one of {SCHEDULES}")
+
+
+@dataclass
+class PolicyStats:
+    """What the learner's current policy implies, for every run at once.
+
+    Attributes:
+        policy: ``(R, S, A)`` soft-optimal policy of the current reward.
+        mu: ``(R, S, d)`` feature expectations ``mu^{pi_t, s}`` from every state.
+        value: ``(R, S)`` plain value of the policy under the evaluation reward (if given).
+    """
+
+    policy: Tensor
+    mu: Tensor
+    value: Tensor | None
+
+
+def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = None) -> PolicyStats:
+    """Soft VI on ``reward (R, S)``, then ``mu`` (and the value under ``eval_reward (S,)``) in one solve."""
+    policy = soft_value_iteration(mdp, reward).policy.detach()
+    rhs = mdp.features_masked
+    if eval_reward is not None:
+        rhs = torch.cat([rhs, (eval_reward * mdp.nonterminal).unsqueeze(-1)], dim=-1)
+    sol = solve_forward(mdp, policy, rhs)  # (R, S, d [+1])
+    d = mdp.num_features
+    return PolicyStats(policy, sol[..., :d], sol[..., d] if eval_reward is not None else None)
+
+
+def batch_mce_irl(
+    mdp: TabularMDP,
+    mu_demo: Tensor,
+    starts: Tensor,
+    *,
+    weights: Tensor | None = None,
+    lam0: Tensor | None = None,
+    lr: float = 0.5,
+    iters: int = 500,
+    radius: float = float("inf"),
+    tol: float = 0.0,
+) -> Tensor:
+    """Batch MCE-IRL by projected gradient ascent on the causal log-likelihood.
+
+    The gradient of the (weighted) log-likelihood is ``sum_k w_k (mu_demo_k - mu^{pi_lambda, s_k})``.
+
+    Args:
+        mu_demo: ``(K, d)`` or ``(R, K, d)`` demonstrations' (mean) feature counts per start.
+        starts: ``(K,)`` start state of each row of ``mu_demo``.
+        weights: ``(K,)`` weights summing to 1 (default uniform).
+        lam0: ``(d,)`` or ``(R, d)`` initial parameters (default 0).
+        lr: step size; iters: number of steps; radius: Omega's radius.
+        tol: stop early once every run's gradient norm is below ``tol``.
+
+    Returns:
+        ``(d,)`` or ``(R, d)`` fitted parameters.
+    """
+    starts = torch.as_tensor(starts, device=mdp.device).long()
+    K, d = starts.shape[0], mdp.num_features
+    if mu_demo.shape[-2:] != (K, d):
+        raise ValueError(f"mu_demo: expected (..., K, d) = (..., {K}, {d}), got {tuple(mu_demo.shape)}")
+    w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
+    lam = torch.zeros(mu_demo.shape[:-2] + (d,), dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.clone()
+    target = (w[:, None] * mu_demo).sum(-2)
+    for _ in range(iters):
+        stats = policy_stats(mdp, lam @ mdp.features_masked.T)
+        grad = target - (w[:, None] * stats.mu[..., starts, :]).sum(-2)
+        lam = project_ball(lam + lr * grad, radius)
+        if tol > 0 and bool((grad.norm(dim=-1) < tol).all()):
+            break
+    return lam
+
+
+class SequentialMCEIRL:
+    """Algorithm 2 for ``R`` runs at once: online projected gradient on ``lambda (R, d)``.
+
+    Args:
+        mdp: the MDP (the learner knows ``M \\ R``).
+        lam1: ``(R, d)`` initial parameters ``lambda_1``.
+        eta: learning rate (or the schedule's scale); schedule: one of :data:`SCHEDULES`.
+        radius: Omega's radius ``r``.
+        eval_reward: ``(S,)`` optional reward under which to report the policy's value.
+    """
+
+    def __init__(self, mdp: TabularMDP, lam1: Tensor, *, eta: float, schedule: str = "constant",
+                 radius: float = float("inf"), eval_reward: Tensor | None = None) -> None:
+        if eta <= 0:
+            raise ValueError(f"learner.eta: expected a positive learning rate, got {eta}")
+        if schedule not in SCHEDULES:
+            raise ValueError(f"learner.schedule: unknown {schedule!r}; expected one of {SCHEDULES}")
+        self.mdp, self.eta, self.schedule, self.radius = mdp, float(eta), schedule, float(radius)
+        self.eval_reward = eval_reward
+        self.lam = project_ball(lam1.to(mdp.dtype), self.radius)
+        self.lam_sum = torch.zeros_like(self.lam)
+        self.t = 1
+        self.stats = policy_stats(mdp, self.reward(), eval_reward)
+
+    @property
+    def params(self) -> Tensor:
+        """``(R, d)``: the parameters the teacher sees (``lambda_t``)."""
+        return self.lam
+
+    def reward(self, lam: Tensor | None = None) -> Tensor:
+        """``(R, S)`` reward of ``lambda`` (default the current one)."""
+        return (self.lam if lam is None else lam) @ self.mdp.features_masked.T
+
+    def eta_t(self) -> float:
+        return learning_rate(self.schedule, self.eta, self.t)
+
+    def gradient(self, starts: Tensor, mu_xi: Tensor) -> Tensor:
+        """``(R, d)``: ``mu^{pi_t, s_{t,0}} - mu^{xi_t}`` for each run's demonstration."""
+        rows = torch.arange(self.lam.shape[0], device=self.lam.device)
+        return self.stats.mu[rows, starts] - mu_xi
+
+    def step(self, starts: Tensor, mu_xi: Tensor) -> None:
+        """One update of every run. Args: ``starts (R,)`` state indices, ``mu_xi (R, d)``."""
+        self.lam = project_ball(self.lam - self.eta_t() * self.gradient(starts, mu_xi), self.radius)
+        self.lam_sum = self.lam_sum + self.lam
+        self.t += 1
+        self.stats = policy_stats(self.mdp, self.reward(), self.eval_reward)
+
+    def averaged_params(self) -> Tensor:
+        """``lambda_avg = mean_t lambda_{t+1}`` (Algorithm 3's output; ``lambda_1`` before any step)."""
+        return self.lam_sum / (self.t - 1) if self.t > 1 else self.lam.clone()
+
+    def output_policy(self, averaged: bool) -> Tensor:
+        """``(R, S, A)``: ``pi^{lambda_avg}`` (Algorithm 3) if ``averaged`` else ``pi_{T+1}`` (Algorithm 4)."""
+        if not averaged:
+            return self.stats.policy
+        return soft_value_iteration(self.mdp, self.reward(self.averaged_params())).policy.detach()
+
+    def state_dict(self) -> dict:
+        return {"lam": self.lam.clone(), "lam_sum": self.lam_sum.clone(), "t": self.t}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.lam = state["lam"].to(self.mdp.dtype)
+        self.lam_sum = state["lam_sum"].to(self.mdp.dtype)
+        self.t = int(state["t"])
+        self.stats = policy_stats(self.mdp, self.reward(), self.eval_reward)

@@ -1,0 +1,77 @@
+"""Figures of the paper: convergence (Fig. 2 a-c) and curriculum (Fig. 3), from metrics tables.
+
+Inputs are ``{label: {column: (T + 1, R) array}}`` as returned by
+:func:`torch_aitl.records.read_metrics` (or built from a :class:`~torch_aitl.experiment.History`).
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+Table = Mapping[str, np.ndarray]
+
+
+def _mean_se(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    mean = np.nanmean(a, axis=1)
+    n = np.sum(~np.isnan(a), axis=1).clip(min=1)
+    se = np.nanstd(a, axis=1, ddof=1 if a.shape[1] > 1 else 0) / np.sqrt(n)
+    return mean, se
+
+
+def _band(ax, a: np.ndarray, label: str, **kw) -> None:
+    mean, se = _mean_se(a)
+    t = np.arange(len(mean))
+    (line,) = ax.plot(t, mean, label=label, **kw)
+    ax.fill_between(t, mean - se, mean + se, color=line.get_color(), alpha=0.2, linewidth=0)
+
+
+def convergence_figure(tables: Mapping[str, Table], *, mu_tasks: Sequence[int] = (4, 7),
+                       features: Sequence[str] = ("grass", "HOV")):
+    """Fig. 2: (a) ``||lambda_t - lambda*||``, (b) ``mu`` distance on the probe tasks, (c) on probe features.
+
+    Mean and standard error over runs, one colour per teacher (label).
+    """
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    styles = ["-", "--", ":", "-."]
+    for i, (label, tab) in enumerate(tables.items()):
+        _band(axes[0], tab["lambda_dist"], label)
+        for j, k in enumerate(mu_tasks):
+            if f"mu_dist_T{k}" in tab:
+                _band(axes[1], tab[f"mu_dist_T{k}"], f"{label} T{k}", linestyle=styles[j % 4], color=f"C{i}")
+        for j, f in enumerate(features):
+            if f"mu_gap_{f}" in tab:
+                _band(axes[2], tab[f"mu_gap_{f}"], f"{label} {f}", linestyle=styles[j % 4], color=f"C{i}")
+    axes[0].set(title=r"(a) $\|\lambda_t - \lambda^*\|_2$", xlabel="t (demonstrations)")
+    axes[1].set(title=r"(b) $\|\mu^{\pi_t,s} - \mu^{\pi^*,s}\|_2$ per task", xlabel="t (demonstrations)")
+    axes[2].set(title=r"(c) $|\mu^{\pi_t,s}_f - \mu^{\pi^*,s}_f|$ per feature", xlabel="t (demonstrations)")
+    for ax in axes:
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def curriculum_figure(task_tables: Mapping[str, np.ndarray], num_tasks: int = 8):
+    """Fig. 3: for each setting, the share of runs that picked each task at each step (a heatmap).
+
+    Args:
+        task_tables: ``{label: (T + 1, R) tasks}`` (row 0, the initial row with -1, is skipped).
+    """
+    n = len(task_tables)
+    fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.6), squeeze=False)
+    for ax, (label, tasks) in zip(axes[0], task_tables.items()):
+        tasks = np.asarray(tasks)[1:].astype(int)
+        share = np.stack([(tasks == k).mean(1) for k in range(num_tasks)])  # (K, T)
+        im = ax.imshow(share, aspect="auto", origin="lower", cmap="Blues", vmin=0, vmax=1,
+                       extent=(0.5, tasks.shape[0] + 0.5, -0.5, num_tasks - 0.5), interpolation="nearest")
+        ax.set(title=label, xlabel="t (demonstrations)", ylabel="task picked", yticks=range(num_tasks),
+               yticklabels=[f"T{k}" for k in range(num_tasks)])
+    fig.colorbar(im, ax=axes[0].tolist(), label="share of runs")
+    return fig

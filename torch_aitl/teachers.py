@@ -1,0 +1,267 @@
+"""Teachers: who picks the learner's next (start state, demonstration), for ``R`` runs at once.
+
+* :class:`AgnosticTeacher` (Algorithm 3): ``xi_t ~ (pi^E, M)``, start state from ``P0``.
+* :class:`AssistiveTeacher` (Algorithm 4): scores every candidate of a pool with objective (6),
+  ``eta^2 ||mu^{pi_t,s} - mu^xi||^2 - 2 eta <lambda_t - lambda*, mu^{pi_t,s} - mu^xi>``, in one
+  tensor evaluation (:func:`score_pool`) and gives the argmin.
+* :class:`SyntheticTeacher`: gives ``mu^syn = mu^{pi_t,s} - beta (lambda_t - lambda*)`` itself
+  (the ``Delta = 0`` bound of Theorem 2; ``beta = 1/eta`` lands on ``lambda*`` in one step).
+* :class:`BlackboxTeacher`: does not see ``lambda_t``; demonstrates (a fresh expert trajectory)
+  from the start state where the learner's value under the true reward falls furthest short of
+  the expert's.
+
+Randomness comes from :class:`RunStreams`, one seeded stream per run, drawn up front, so a run's
+choices do not depend on which other runs share its batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .demonstrations import discounted_feature_counts, inverse_cdf, sample_trajectories
+from .learners import SequentialMCEIRL
+from .mdp import TabularMDP, Tensor
+from .targets import TeachingTarget
+
+TEACHERS = ("agnostic", "assistive", "synthetic", "blackbox")
+
+
+class RunStreams:
+    """Independent random streams, one per run id, from one experiment seed.
+
+    Run ``r``'s stream is seeded by ``SeedSequence(seed, spawn_key=(r,))``, so run ``r`` draws the
+    same numbers whether it runs alone or among 29 others.
+    """
+
+    def __init__(self, seed: int, run_ids, device="cpu") -> None:
+        self.seed = int(seed)
+        self.run_ids = [int(r) for r in run_ids]
+        self.device = device
+        self._gens = []
+        for r in self.run_ids:
+            state = np.random.SeedSequence(self.seed, spawn_key=(r,)).generate_state(2, dtype=np.uint32)
+            self._gens.append(torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1])))
+
+    def uniform(self, *shape: int) -> Tensor:
+        """``(R, *shape)`` float64 uniforms in ``[0, 1)``, row ``i`` from run ``run_ids[i]``'s stream.
+
+        A loop over runs, but only at set-up: teachers draw everything they need up front.
+        """
+        return torch.stack([torch.rand(shape, generator=g, dtype=torch.float64) for g in self._gens]).to(self.device)
+
+    def state_dict(self) -> list:
+        return [g.get_state() for g in self._gens]
+
+    def load_state_dict(self, states: list) -> None:
+        for g, s in zip(self._gens, states):
+            g.set_state(s)
+
+
+@dataclass
+class Choice:
+    """A teacher's pick for every run.
+
+    Attributes:
+        starts: ``(R,)`` start state indices ``s_{t,0}``.
+        mu_xi: ``(R, d)`` the demonstrations' feature counts ``mu^{xi_t}``.
+        extras: per-run diagnostics ``(R,)`` (e.g. ``delta``, ``beta``, ``objective``).
+    """
+
+    starts: Tensor
+    mu_xi: Tensor
+    extras: dict = field(default_factory=dict)
+
+
+def score_pool(mu_pi: Tensor, mu_pool: Tensor, lam_gap: Tensor, eta: float) -> Tensor:
+    """Objective (6) for every candidate of every run, in one tensor evaluation.
+
+    Args:
+        mu_pi: ``(R, K, d)`` learner's ``mu^{pi_t, s_k}`` at each candidate start state.
+        mu_pool: ``(R, K, M, d)`` candidates' ``mu^xi`` (``M`` per start state).
+        lam_gap: ``(R, d)`` ``lambda_t - lambda*``.
+        eta: the learner's ``eta_t``.
+
+    Returns:
+        ``(R, K, M)`` objective values (lower is better).
+    """
+    diff = mu_pi.unsqueeze(-2) - mu_pool  # (R, K, M, d)
+    return eta**2 * (diff * diff).sum(-1) - 2 * eta * torch.einsum("rkmd,rd->rkm", diff, lam_gap)
+
+
+def synthetic_fit(grad: Tensor, lam_gap: Tensor, eta: float) -> tuple[Tensor, Tensor]:
+    """How far a demonstration is from the synthetic optimum (eq. 7).
+
+    With ``grad = mu^{pi_t,s} - mu^xi``, ``mu^syn = mu^{pi_t,s} - beta lam_gap``; ``beta`` is chosen
+    in ``[0, 1/eta]`` to minimise ``delta = ||mu^xi - mu^syn|| = ||beta lam_gap - grad||``.
+
+    Args: ``grad (R, d)``, ``lam_gap (R, d)``. Returns ``(beta (R,), delta (R,))``.
+    """
+    denom = (lam_gap * lam_gap).sum(-1)
+    beta = torch.where(denom > 0, (grad * lam_gap).sum(-1) / denom.clamp_min(1e-300), torch.zeros_like(denom))
+    beta = beta.clamp(0.0, 1.0 / eta)
+    delta = (beta[:, None] * lam_gap - grad).norm(dim=-1)
+    return beta, delta
+
+
+@dataclass
+class TeachingContext:
+    """What every teacher is built from."""
+
+    mdp: TabularMDP
+    target: TeachingTarget
+    start_states: Tensor  # (K,) candidate start states (the support of P0)
+    horizon: int
+    steps: int
+    streams: RunStreams
+
+
+class Teacher:
+    """Base class: ``choose(learner, t)`` returns a :class:`Choice` for all runs."""
+
+    name = "teacher"
+    extra_names: tuple[str, ...] = ()  # per-run diagnostics in Choice.extras, logged as columns
+
+    def __init__(self, ctx: TeachingContext) -> None:
+        self.ctx = ctx
+
+    @property
+    def runs(self) -> int:
+        return len(self.ctx.streams.run_ids)
+
+    def choose(self, learner: SequentialMCEIRL, t: int) -> Choice:
+        raise NotImplementedError
+
+    def _expert_demos(self, starts: Tensor, u: Tensor) -> Tensor:
+        """``(N, d)`` feature counts of fresh expert trajectories from ``starts (N,)`` with uniforms ``u (N, H, 2)``."""
+        demos = sample_trajectories(self.ctx.mdp, self.ctx.target.expert_policy, starts, horizon=self.ctx.horizon, uniforms=u)
+        return discounted_feature_counts(self.ctx.mdp, demos)
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
+
+
+class AgnosticTeacher(Teacher):
+    """Algorithm 3: a random expert demonstration from a random start state ``s ~ P0``."""
+
+    name = "agnostic"
+
+    def __init__(self, ctx: TeachingContext) -> None:
+        super().__init__(ctx)
+        H = ctx.horizon
+        self._u = ctx.streams.uniform(ctx.steps, 1 + 2 * H)  # (R, T, 1 + 2H)
+
+    def choose(self, learner, t):
+        u = self._u[:, t - 1]
+        p0 = self.ctx.mdp.initial.expand(self.runs, -1)
+        starts = inverse_cdf(p0, u[:, 0])
+        return Choice(starts, self._expert_demos(starts, u[:, 1:].reshape(self.runs, -1, 2)))
+
+
+class BlackboxTeacher(Teacher):
+    """Blackbox: demonstrate where the learner's true-reward value falls furthest short of the expert's."""
+
+    name = "blackbox"
+    extra_names = ("value_shortfall",)
+
+    def __init__(self, ctx: TeachingContext) -> None:
+        super().__init__(ctx)
+        self._u = ctx.streams.uniform(ctx.steps, 2 * ctx.horizon)
+
+    def choose(self, learner, t):
+        K = self.ctx.start_states
+        if learner.stats.value is None:
+            raise ValueError("blackbox teacher: the learner must report values under the true reward (eval_reward)")
+        gap = self.ctx.target.expert_value[K] - learner.stats.value[:, K]  # (R, K)
+        starts = K[gap.argmax(-1)]
+        mu = self._expert_demos(starts, self._u[:, t - 1].reshape(self.runs, -1, 2))
+        return Choice(starts, mu, {"value_shortfall": gap.amax(-1)})
+
+
+class SyntheticTeacher(Teacher):
+    """The unconstrained optimum of (6): ``mu^syn = mu^{pi_t,s} - beta (lambda_t - lambda*)``."""
+
+    name = "synthetic"
+    extra_names = ("beta", "delta")
+
+    def __init__(self, ctx: TeachingContext, beta: float | None = None) -> None:
+        super().__init__(ctx)
+        if beta is not None and beta < 0:
+            raise ValueError(f"teacher.beta: expected >= 0 (or null for 1/eta), got {beta}")
+        self.beta = beta
+        self._u = ctx.streams.uniform(ctx.steps)
+
+    def choose(self, learner, t):
+        eta = learner.eta_t()
+        beta = 1.0 / eta if self.beta is None else self.beta
+        # Objective (6) at mu^syn does not depend on s: take s ~ P0.
+        starts = inverse_cdf(self.ctx.mdp.initial.expand(self.runs, -1), self._u[:, t - 1])
+        gap = learner.params - self.ctx.target.lam_star
+        rows = torch.arange(self.runs, device=gap.device)
+        mu_syn = learner.stats.mu[rows, starts] - beta * gap
+        zeros = torch.zeros(self.runs, dtype=gap.dtype, device=gap.device)
+        return Choice(starts, mu_syn, {"beta": zeros + beta, "delta": zeros})
+
+
+class AssistiveTeacher(Teacher):
+    """Algorithm 4: the argmin of objective (6) over a pool of (start state, demonstration).
+
+    Args:
+        demos_per_start: ``N`` sampled expert demonstrations per start state (per run).
+        include_expected: also offer the exact ``mu^{pi^E, s}`` of every start state.
+    """
+
+    name = "assistive"
+    extra_names = ("objective", "beta", "delta")
+
+    def __init__(self, ctx: TeachingContext, demos_per_start: int = 5, include_expected: bool = False) -> None:
+        super().__init__(ctx)
+        if demos_per_start < 0 or (demos_per_start == 0 and not include_expected):
+            raise ValueError(
+                f"teacher.pool.demos_per_start: expected >= 1 (or 0 with include_expected), got {demos_per_start}"
+            )
+        K = ctx.start_states
+        R, H, d = self.runs, ctx.horizon, ctx.mdp.num_features
+        parts = []
+        if demos_per_start > 0:
+            starts = K.repeat_interleave(demos_per_start)  # (K*N,)
+            u = ctx.streams.uniform(starts.numel(), H, 2)  # (R, K*N, H, 2)
+            mu = self._expert_demos(starts.repeat(R), u.reshape(-1, H, 2))
+            parts.append(mu.reshape(R, len(K), demos_per_start, d))
+        if include_expected:
+            parts.append(ctx.target.mu_expert[K].expand(R, -1, -1).unsqueeze(2))
+        self.mu_pool = torch.cat(parts, dim=2)  # (R, K, M, d)
+
+    @property
+    def pool_size(self) -> int:
+        return int(self.mu_pool.shape[1] * self.mu_pool.shape[2])
+
+    def choose(self, learner, t):
+        K = self.ctx.start_states
+        eta = learner.eta_t()
+        gap = learner.params - self.ctx.target.lam_star  # (R, d)
+        mu_pi = learner.stats.mu[:, K]  # (R, K, d)
+        obj = score_pool(mu_pi, self.mu_pool, gap, eta).flatten(1)  # (R, K*M)
+        best = obj.argmin(-1)
+        M = self.mu_pool.shape[2]
+        k, m = best // M, best % M
+        rows = torch.arange(self.runs, device=gap.device)
+        mu_xi = self.mu_pool[rows, k, m]
+        beta, delta = synthetic_fit(mu_pi[rows, k] - mu_xi, gap, eta)
+        return Choice(K[k], mu_xi, {"objective": obj[rows, best], "beta": beta, "delta": delta})
+
+
+def make_teacher(name: str, ctx: TeachingContext, **options) -> Teacher:
+    """Build a teacher by name (one of :data:`TEACHERS`)."""
+    classes = {c.name: c for c in (AgnosticTeacher, AssistiveTeacher, SyntheticTeacher, BlackboxTeacher)}
+    if name not in classes:
+        raise ValueError(f"teacher.name: unknown teacher {name!r}; expected one of {TEACHERS}")
+    try:
+        return classes[name](ctx, **options)
+    except TypeError as err:
+        raise ValueError(f"teacher ({name}): bad options {sorted(options)}: {err}") from err
