@@ -58,6 +58,8 @@ def validate(cfg: Mapping) -> None:
     _number(cfg, "learner.radius", lo=0, lo_open=True, allowed="a positive radius r of Omega")
     sched = OmegaConf.select(cfg, "learner.schedule")
     _need(sched in SCHEDULES, "learner.schedule", sched, f"one of {list(SCHEDULES)}")
+    im = OmegaConf.select(cfg, "learner.init.method")
+    _need(im in ("lbfgs", "gradient"), "learner.init.method", im, "one of ['lbfgs', 'gradient']")
     _number(cfg, "learner.init.iters", lo=0, integer=True, allowed="an integer >= 0")
     _number(cfg, "learner.init.lr", lo=0, lo_open=True, allowed="a positive step size")
     _number(cfg, "learner.init.demos_per_task", lo=0, integer=True, allowed="an integer >= 0 (0: exact)")

@@ -14,7 +14,7 @@ import torch
 
 from .demonstrations import discounted_feature_counts, sample_trajectories
 from .envs.car_world import CarWorld, make_car_world
-from .learners import SequentialMCEIRL, batch_mce_irl
+from .learners import SequentialMCEIRL, batch_mce_irl, batch_mce_irl_lbfgs, project_ball
 from .targets import TeachingTarget, make_target
 from .teachers import RunStreams, Teacher, TeachingContext, make_teacher
 
@@ -170,13 +170,21 @@ def build_world(cfg: Mapping, dtype: torch.dtype, device: str) -> CarWorld:
     )
 
 
+INIT_METHODS = ("lbfgs", "gradient")
+
+
 def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, runs: int, lr: float, iters: int,
-                       radius: float, demos_per_task: int = 0, streams: RunStreams | None = None) -> torch.Tensor:
+                       radius: float, demos_per_task: int = 0, streams: RunStreams | None = None,
+                       method: str = "lbfgs") -> torch.Tensor:
     """``lambda_1 (R, d)``: batch MCE-IRL from 0 on the start states of ``init_tasks`` (NOTES.md, note 4).
 
     ``demos_per_task = 0`` fits the expert's exact feature expectations there (same for every run);
     ``> 0`` fits that many sampled expert demonstrations per task, drawn from each run's stream.
+    ``method="lbfgs"`` fits to convergence (the learner fully has those skills), then projects onto
+    Omega; ``"gradient"`` runs ``iters`` projected gradient steps of size ``lr`` (a partial fit).
     """
+    if method not in INIT_METHODS:
+        raise ValueError(f"learner.init.method: unknown {method!r}; expected one of {INIT_METHODS}")
     mdp = world.mdp
     d = mdp.num_features
     tasks = [int(k) for k in init_tasks]
@@ -186,9 +194,16 @@ def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, r
     if not tasks:
         return torch.zeros(runs, d, dtype=mdp.dtype, device=mdp.device)
     starts = world.start_states[tasks]
+
+    def fit(mu: torch.Tensor) -> torch.Tensor:  # (K, d) or (R, K, d) -> (d,) or (R, d)
+        if method == "gradient":
+            return batch_mce_irl(mdp, mu, starts, lr=lr, iters=iters, radius=radius)
+        if mu.dim() == 3:  # set-up only: one L-BFGS fit per run
+            return torch.stack([fit(m) for m in mu])
+        return project_ball(batch_mce_irl_lbfgs(mdp, mu, starts), radius)
+
     if demos_per_task <= 0:
-        lam = batch_mce_irl(mdp, target.mu_expert[starts], starts, lr=lr, iters=iters, radius=radius)
-        return lam.expand(runs, -1).clone()
+        return fit(target.mu_expert[starts]).expand(runs, -1).clone()
     if streams is None:
         raise ValueError("initial_parameters: sampled pre-training needs run streams")
     H = world.horizon
@@ -196,7 +211,7 @@ def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, r
     rep = starts.repeat_interleave(demos_per_task).repeat(runs)
     demos = sample_trajectories(mdp, target.expert_policy, rep, horizon=H, uniforms=u.reshape(-1, H, 2))
     mu = discounted_feature_counts(mdp, demos).reshape(runs, len(tasks), demos_per_task, d).mean(2)
-    return batch_mce_irl(mdp, mu, starts, lr=lr, iters=iters, radius=radius)
+    return fit(mu)
 
 
 def build_experiment(cfg: Mapping, run_ids: list[int] | None = None) -> Experiment:
@@ -230,7 +245,7 @@ def build_experiment(cfg: Mapping, run_ids: list[int] | None = None) -> Experime
     lam1 = initial_parameters(
         world, target, _get(cfg, "init_tasks", [0, 1, 2, 3]), runs=len(run_ids), lr=float(icfg.get("lr", 0.5)),
         iters=int(icfg.get("iters", 300)), radius=radius, demos_per_task=int(icfg.get("demos_per_task", 0)),
-        streams=streams,
+        streams=streams, method=str(icfg.get("method", "lbfgs")),
     )
     learner = SequentialMCEIRL(mdp, lam1, eta=eta, schedule=str(lcfg.get("schedule", "constant")), radius=radius,
                                eval_reward=target.true_reward)

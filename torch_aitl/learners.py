@@ -176,3 +176,54 @@ class SequentialMCEIRL:
         self.lam_sum = state["lam_sum"].to(self.mdp.dtype)
         self.t = int(state["t"])
         self.stats = policy_stats(self.mdp, self.reward(), self.eval_reward)
+
+
+def mce_log_likelihood(mdp: TabularMDP, lam: Tensor, mu_demo: Tensor, starts: Tensor, weights: Tensor) -> Tensor:
+    """Expected causal log-likelihood ``sum_k w_k (<lambda, mu_demo_k> - V_soft_lambda(s_k))`` (eq. 1).
+
+    Exact for demonstrations' mean feature counts ``mu_demo (K, d)`` from starts ``(K,)``: the
+    log-likelihood telescopes (NOTES.md, note 6), in expectation for stochastic transitions.
+    """
+    V = soft_value_iteration(mdp, lam @ mdp.features_masked.T).V
+    return (weights * ((mu_demo * lam).sum(-1) - V[starts])).sum()
+
+
+def batch_mce_irl_lbfgs(
+    mdp: TabularMDP,
+    mu_demo: Tensor,
+    starts: Tensor,
+    *,
+    weights: Tensor | None = None,
+    lam0: Tensor | None = None,
+    max_iter: int = 500,
+    tol: float = 1e-9,
+) -> Tensor:
+    """Batch MCE-IRL to convergence with L-BFGS (strong-Wolfe line search) on the log-likelihood.
+
+    Much faster than plain gradient ascent on the ill-conditioned car world. The gradient is the
+    closed form ``mu_demo - mu^{pi_lambda}`` (autograd through soft VI's implicit backward), so every
+    step is a combination of gradients and stays in the identifiable subspace reachable from ``lam0``.
+
+    Args:
+        mu_demo: ``(K, d)``; starts ``(K,)``; weights ``(K,)`` (default uniform); lam0 ``(d,)`` (default 0).
+
+    Returns:
+        ``(d,)`` the maximiser reachable from ``lam0``.
+    """
+    starts = torch.as_tensor(starts, device=mdp.device).long()
+    K, d = starts.shape[0], mdp.num_features
+    if mu_demo.shape != (K, d):
+        raise ValueError(f"mu_demo: expected (K, d) = ({K}, {d}), got {tuple(mu_demo.shape)}")
+    w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
+    lam = (torch.zeros(d, dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.detach().clone()).requires_grad_()
+    opt = torch.optim.LBFGS([lam], lr=1.0, max_iter=max_iter, tolerance_grad=tol, tolerance_change=1e-15,
+                            history_size=20, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = -mce_log_likelihood(mdp, lam, mu_demo, starts, w)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return lam.detach()

@@ -1,0 +1,108 @@
+"""The linear MCE-IRL learners: projection, schedules, Algorithm 2 step, batch MCE-IRL."""
+
+import math
+
+import pytest
+import torch
+
+from torch_aitl import feature_expectations, soft_value_iteration
+from torch_aitl.envs import make_car_world
+from torch_aitl.learners import (
+    SequentialMCEIRL,
+    batch_mce_irl,
+    batch_mce_irl_lbfgs,
+    learning_rate,
+    mce_log_likelihood,
+    policy_stats,
+    project_ball,
+)
+
+
+def test_project_ball_keeps_norm_within_radius_and_leaves_inside_points():
+    gen = torch.Generator().manual_seed(0)
+    lam = 10 * torch.randn(50, 7, generator=gen)
+    out = project_ball(lam, 3.0)
+    assert (out.norm(dim=-1) <= 3.0 + 1e-12).all()
+    inside = lam.norm(dim=-1) <= 3.0
+    torch.testing.assert_close(out[inside], lam[inside])
+    # Outside points go to the boundary along their own direction.
+    outside = ~inside
+    torch.testing.assert_close(out[outside].norm(dim=-1), torch.full((int(outside.sum()),), 3.0))
+    cos = torch.nn.functional.cosine_similarity(out[outside], lam[outside], dim=-1)
+    torch.testing.assert_close(cos, torch.ones_like(cos))
+
+
+def test_learning_rate_schedules():
+    assert learning_rate("constant", 0.5, 9) == 0.5
+    assert learning_rate("inv_sqrt", 0.5, 9) == pytest.approx(0.5 / 3)
+    assert learning_rate("inv_t", 0.5, 4) == pytest.approx(0.125)
+    with pytest.raises(ValueError, match="learner.schedule"):
+        learning_rate("cosine", 0.5, 1)
+
+
+def test_sequential_step_is_projected_gradient_step_per_run():
+    world = make_car_world(seed=1)
+    mdp = world.mdp
+    gen = torch.Generator().manual_seed(2)
+    lam1 = torch.randn(3, 10, generator=gen)
+    learner = SequentialMCEIRL(mdp, lam1, eta=0.7, schedule="inv_sqrt", radius=2.5)
+    lam_t = learner.params.clone()
+    starts = world.start_states[torch.tensor([0, 4, 7])]
+    mu_xi = torch.rand(3, 10, generator=gen) * 5
+    learner.step(starts, mu_xi)
+    learner.step(starts, mu_xi)
+    # Reference: the same two steps, one run at a time, written out.
+    for r in range(3):
+        lam = lam_t[r]
+        for t in (1, 2):
+            pol = soft_value_iteration(mdp, lam @ mdp.features_masked.T).policy
+            g = feature_expectations(mdp, pol)[starts[r]] - mu_xi[r]
+            lam = lam - 0.7 / math.sqrt(t) * g
+            lam = lam * min(1.0, 2.5 / float(lam.norm()))
+        torch.testing.assert_close(learner.params[r], lam)
+    assert learner.t == 3
+    torch.testing.assert_close(learner.averaged_params(), (learner.lam_sum / 2))
+
+
+def test_policy_stats_value_matches_mu_for_linear_reward():
+    world = make_car_world(seed=0)
+    lam = torch.randn(2, 10, generator=torch.Generator().manual_seed(0))
+    st = policy_stats(world.mdp, lam @ world.mdp.features_masked.T, world.reward())
+    torch.testing.assert_close(st.value, st.mu @ world.true_weights)
+
+
+def test_batch_mce_irl_lbfgs_recovers_expert_policy_on_its_tasks():
+    world = make_car_world(seed=0)
+    mdp = world.mdp
+    lam_true = 5 * world.true_weights
+    expert = soft_value_iteration(mdp, world.reward(lam_true)).policy
+    starts = world.start_states[:4]
+    mu_e = feature_expectations(mdp, expert)[starts]
+    lam = batch_mce_irl_lbfgs(mdp, mu_e, starts)
+    pol = soft_value_iteration(mdp, world.reward(lam)).policy
+    mu = feature_expectations(mdp, pol)[starts]
+    assert (mu - mu_e).abs().max() < 1e-6
+    # Never-seen skills stay untouched: features absent from T0-T3 (grass, ped, HOV, ped1) keep weight 0.
+    assert lam[[2, 4, 5, 7]].abs().max() < 1e-12
+
+
+def test_batch_gradient_ascent_increases_log_likelihood_monotonically():
+    world = make_car_world(seed=0)
+    mdp = world.mdp
+    expert = soft_value_iteration(mdp, world.reward(5 * world.true_weights)).policy
+    mu_e = feature_expectations(mdp, expert)[world.start_states]
+    w = torch.full((8,), 1 / 8)
+    lls = []
+    lam = torch.zeros(10)
+    for _ in range(4):
+        lam = batch_mce_irl(mdp, mu_e, world.start_states, lam0=lam, lr=0.3, iters=5)
+        lls.append(float(mce_log_likelihood(mdp, lam, mu_e, world.start_states, w)))
+    assert all(b > a for a, b in zip(lls, lls[1:]))
+
+
+def test_learner_rejects_bad_eta_and_schedule():
+    mdp = make_car_world().mdp
+    with pytest.raises(ValueError, match="learner.eta"):
+        SequentialMCEIRL(mdp, torch.zeros(1, 10), eta=-1.0)
+    with pytest.raises(ValueError, match="learner.schedule"):
+        SequentialMCEIRL(mdp, torch.zeros(1, 10), eta=1.0, schedule="warp")
