@@ -4,6 +4,7 @@ defaults:
   - learner: mce_irl
   - teacher: assistive
   - _self_
+  - experiment: null   # experiment=paper: the paper's figures (a -m sweep)
 
 steps: 300            # demonstrations per run (T)
 runs: 30              # independent runs, one batch dimension
@@ -11,6 +12,7 @@ seed: 0               # seeds every run's stream (run r: SeedSequence(seed, spaw
 init_tasks: [0, 1, 2, 3]   # the learner's initial skills: batch MCE-IRL on these tasks' start states
 device: cpu
 dtype: float64
+resume: null          # a run directory: continue its interrupted run from checkpoint.pt
 
 expert:
   kind: soft          # soft: soft-optimal policy of scale * w; optimal: hard-optimal policy of w

@@ -1,8 +1,8 @@
 """Run a configured experiment with its logs: ``metrics.csv``, TensorBoard, figures, checkpoints.
 
 Used by ``train.py``. Logs are flushed every ``logging.flush_every`` steps and a checkpoint is
-written atomically (write, then rename) at the same time; Ctrl-C or SIGTERM flushes everything,
-writes a last checkpoint and exits cleanly. ``resume=<run dir>`` continues from the checkpoint:
+written atomically (write, then rename) at the same time; Ctrl-C or SIGTERM lets the current step
+finish, flushes everything, writes a last checkpoint and exits cleanly. ``resume=<run dir>`` continues from the checkpoint:
 every random number is pre-drawn from per-run streams, so the resumed metrics equal those of an
 uninterrupted run row for row.
 """
@@ -101,6 +101,8 @@ def run(cfg: DictConfig, out_dir: str) -> dict[str, Any]:
         if tb is not None:
             tb.flush()
 
+    stop: dict[str, str] = {}
+
     def on_step(t: int, row: dict) -> None:
         csv_log.write(t, row)
         if tb is not None:
@@ -108,25 +110,28 @@ def run(cfg: DictConfig, out_dir: str) -> dict[str, Any]:
         if bar is not None and t > 0:
             bar.update(1)
             bar.set_postfix(lambda_dist=f"{float(row['lambda_dist'].mean()):.3g}")
-        if t % flush_every == 0:
+        # Checkpoints are written only here, between steps, where learner, teacher and logs agree.
+        if t % flush_every == 0 or stop or t == exp.steps:
             flush()
             save_checkpoint(ckpt_path, exp, cfg_yaml)
+        if stop:
+            raise Interrupted(stop["signal"])
 
     def on_signal(signum, frame):
-        raise Interrupted(signal.Signals(signum).name)
+        # Deferred: the step in progress finishes and is logged before the run stops.
+        stop["signal"] = signal.Signals(signum).name
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     t0 = time.perf_counter()
     interrupted = None
     try:
         exp.run(on_step)
-    except (Interrupted, KeyboardInterrupt) as err:
-        interrupted = str(err) or "KeyboardInterrupt"
+    except Interrupted as err:
+        interrupted = str(err)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
         flush()
-        save_checkpoint(ckpt_path, exp, cfg_yaml)
         if bar is not None:
             bar.close()
     if interrupted:
