@@ -1,0 +1,138 @@
+"""The paper-reproduction report: Figure 2, Figure 3 and a table from a sweep of ``train.py`` jobs.
+
+``python train.py -m experiment=paper`` runs the sweep and, through the Hydra callback
+:class:`PaperReport`, writes ``<sweep dir>/paper/``. The same report can be rebuilt from any sweep
+directory with ``python -m torch_aitl.report <sweep dir>``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from .records import read_metrics
+
+FRACTIONS = (0.5, 0.25, 0.1, 0.05)
+FIG2_INIT = [0, 1, 2, 3]
+FIG3_INITS = ([0], [0, 1, 2, 3], [0, 1, 2, 3, 4, 5])
+
+
+def _init_label(tasks) -> str:
+    tasks = list(tasks)
+    if not tasks:
+        return "none"
+    return f"T{tasks[0]}" if len(tasks) == 1 else f"T{tasks[0]}-T{tasks[-1]}"
+
+
+def collect_jobs(sweep_dir: str) -> list[dict[str, Any]]:
+    """Every finished job under ``sweep_dir``: its teacher, init_tasks and metrics table."""
+    jobs = []
+    for cfg_path in sorted(Path(sweep_dir).glob("*/.hydra/config.yaml")):
+        job_dir = cfg_path.parent.parent
+        metrics = job_dir / "metrics.csv"
+        if not metrics.exists():
+            continue
+        cfg = OmegaConf.load(cfg_path)
+        tables = read_metrics(str(metrics))
+        name = str(cfg.teacher.name)
+        if name not in tables:
+            continue
+        jobs.append({"dir": str(job_dir), "teacher": name, "init_tasks": [int(k) for k in cfg.init_tasks],
+                     "table": tables[name], "steps": int(cfg.steps), "runs": int(cfg.runs)})
+    return jobs
+
+
+def demonstrations_needed(lambda_dist: np.ndarray, fraction: float) -> int | None:
+    """First ``t`` at which the mean over runs of ``||lambda_t - lambda*||`` is <= ``fraction`` of ``t = 0``'s."""
+    mean = np.nanmean(lambda_dist, axis=1)
+    hit = np.flatnonzero(mean <= fraction * mean[0])
+    return int(hit[0]) if hit.size else None
+
+
+def curriculum_shares(tasks: np.ndarray, window: slice, num_tasks: int = 8) -> list[float]:
+    """Share of picks per task over the steps in ``window`` (all runs)."""
+    t = np.asarray(tasks)[1:][window].astype(int).ravel()
+    return [float((t == k).mean()) if t.size else 0.0 for k in range(num_tasks)]
+
+
+def paper_report(sweep_dir: str) -> dict[str, Any]:
+    """Write ``figure2.png``, ``figure3.png``, ``table.md`` and ``report.json`` into ``<sweep_dir>/paper``."""
+    import matplotlib.pyplot as plt
+
+    from .plots import convergence_figure, curriculum_figure
+
+    jobs = collect_jobs(sweep_dir)
+    out = Path(sweep_dir) / "paper"
+    out.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {"sweep_dir": str(sweep_dir), "convergence": {}, "curriculum": {}}
+
+    fig2 = {j["teacher"]: j["table"] for j in jobs if j["init_tasks"] == FIG2_INIT and j["teacher"] in ("assistive", "agnostic")}
+    lines = ["| teacher | " + " | ".join(f"t for {int(f * 100)}% of initial" for f in FRACTIONS) + " | final / initial |",
+             "|---|" + "---|" * (len(FRACTIONS) + 1)]
+    for name, tab in fig2.items():
+        ld = tab["lambda_dist"]
+        needed = [demonstrations_needed(ld, f) for f in FRACTIONS]
+        T = ld.shape[0] - 1
+        final = float(np.nanmean(ld[-1]) / np.nanmean(ld[0]))
+        report["convergence"][name] = {"needed": dict(zip(map(str, FRACTIONS), needed)), "final_over_initial": final,
+                                       "initial": float(np.nanmean(ld[0])), "runs": int(ld.shape[1]), "steps": T}
+        cells = [str(n) if n is not None else f"> {T}" for n in needed]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {final:.3g} |")
+    if fig2:
+        fig = convergence_figure(fig2)
+        fig.savefig(out / "figure2.png", dpi=110)
+        plt.close(fig)
+
+    fig3 = {}
+    lines += ["", "| initial skills | top tasks, steps 1-20 | top tasks, all steps |", "|---|---|---|"]
+    for init in FIG3_INITS:
+        match = [j for j in jobs if j["teacher"] == "assistive" and j["init_tasks"] == init]
+        if not match:
+            continue
+        tasks = match[0]["table"]["task"]
+        label = f"initial skills {_init_label(init)}"
+        fig3[label] = tasks
+        early, overall = curriculum_shares(tasks, slice(0, 20)), curriculum_shares(tasks, slice(None))
+        report["curriculum"][_init_label(init)] = {"first_20": early, "all": overall}
+
+        def top(sh):
+            order = np.argsort(sh)[::-1][:3]
+            return ", ".join(f"T{k} {sh[k]:.0%}" for k in order if sh[k] > 0)
+
+        lines.append(f"| {_init_label(init)} | {top(early)} | {top(overall)} |")
+    if fig3:
+        fig = curriculum_figure(fig3)
+        fig.savefig(out / "figure3.png", dpi=110)
+        plt.close(fig)
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+try:
+    from hydra.experimental.callback import Callback
+except ImportError:  # pragma: no cover - hydra is a core dependency
+    Callback = object
+
+
+class PaperReport(Callback):
+    """Hydra callback: after a ``-m`` sweep, build the paper report in ``<sweep dir>/paper``."""
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        sweep_dir = str(config.hydra.sweep.dir)
+        report = paper_report(sweep_dir)
+        print(f"paper report: {os.path.join(sweep_dir, 'paper')} ({len(report['convergence'])} convergence curves, "
+              f"{len(report['curriculum'])} curricula)")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m torch_aitl.report <sweep dir>")
+    paper_report(sys.argv[1])
+    print((Path(sys.argv[1]) / "paper" / "table.md").read_text())
