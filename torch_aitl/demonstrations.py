@@ -83,7 +83,10 @@ class Demonstrations:
 def inverse_cdf(probs: Tensor, u: Tensor) -> Tensor:
     """Sample indices from the rows of ``probs (N, K)`` given uniforms ``u (N,)`` in ``[0, 1)``."""
     cdf = probs.cumsum(-1)
-    idx = torch.searchsorted(cdf, (u.to(cdf.dtype) * cdf[:, -1]).unsqueeze(-1).contiguous(), right=True)
+    total = cdf[:, -1:]
+    # u can round up to 1 in float32: keep the target below the total, or a trailing zero-probability index wins.
+    target = torch.minimum(u.to(cdf.dtype).unsqueeze(-1) * total, torch.nextafter(total, torch.zeros_like(total)))
+    idx = torch.searchsorted(cdf, target.contiguous(), right=True)
     return idx.squeeze(-1).clamp_max(probs.shape[-1] - 1)
 
 
@@ -165,7 +168,10 @@ def save_demonstrations(path, demos: Demonstrations) -> None:
 
 def load_demonstrations(path, mdp: TabularMDP | None = None) -> Demonstrations:
     """Read an ``.npz`` written by :func:`save_demonstrations` (``allow_pickle=False``)."""
-    with np.load(path, allow_pickle=False) as f:
+    f = np.load(path, allow_pickle=False)
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: expected an .npz archive with states, actions, lengths, got a single array")
+    with f:
         missing = {"states", "actions", "lengths"} - set(f.files)
         if missing:
             raise ValueError(f"{path}: missing arrays {sorted(missing)}; expected states, actions, lengths")

@@ -32,7 +32,8 @@ def causal_log_likelihood(log_policy: Tensor, demos: Demonstrations, gamma: floa
     a = demos.actions.clamp_min(0)
     lp = log_policy[..., s, a]  # (..., N, H)
     disc = gamma ** torch.arange(demos.horizon, dtype=log_policy.dtype, device=log_policy.device)
-    return (lp * (disc * mask.to(log_policy.dtype))).sum(-1)
+    # Padding points at (0, 0), which may be -inf under a hard policy: select, since -inf * 0 is NaN.
+    return torch.where(mask, lp * disc, torch.zeros((), dtype=lp.dtype, device=lp.device)).sum(-1)
 
 
 def expected_causal_log_likelihood(

@@ -1,0 +1,344 @@
+"""Soft and hard value iteration against slow references written with Python loops."""
+
+import math
+
+import pytest
+import torch
+
+from torch_aitl import ConvergenceError, TabularMDP, soft_value_iteration, value_iteration
+
+
+def random_mdp(S=6, A=3, d=3, gamma=0.9, terminal=(), seed=0, sparse=False):
+    """A random stochastic MDP; ``terminal`` lists absorbing states (self-loops)."""
+    g = torch.Generator().manual_seed(seed)
+    T = torch.rand(S, A, S, generator=g) ** 2
+    T = T / T.sum(-1, keepdim=True)
+    term = torch.zeros(S, dtype=torch.bool)
+    for s in terminal:
+        term[s] = True
+        T[s] = 0.0
+        T[s, :, s] = 1.0
+    phi = torch.randn(S, d, generator=g)
+    p0 = torch.ones(S) / S
+    if not sparse:
+        return TabularMDP(T, phi, gamma, p0, term)
+    idx = torch.arange(S).expand(S, A, S)  # every successor listed, zeros included
+    return TabularMDP(None, phi, gamma, p0, term, next_states=idx, next_probs=T)
+
+
+def dag_mdp(S=7, A=3, seed=0, sparse=False, deterministic=False):
+    """Moves only go to higher states and the last state is terminal: every trajectory ends."""
+    g = torch.Generator().manual_seed(seed)
+    T = torch.zeros(S, A, S)
+    for s in range(S - 1):
+        for a in range(A):
+            if deterministic:
+                T[s, a, int(torch.randint(s + 1, S, (1,), generator=g))] = 1.0
+            else:
+                T[s, a, s + 1:] = torch.rand(S - 1 - s, generator=g)
+    T[S - 1, :, S - 1] = 1.0
+    T = T / T.sum(-1, keepdim=True)
+    term = torch.arange(S) == S - 1
+    phi = torch.randn(S, 2, generator=g)
+    if not sparse:
+        return TabularMDP(T, phi, 0.9, torch.ones(S) / S, term)
+    return TabularMDP(None, phi, 0.9, torch.ones(S) / S, term, next_states=torch.arange(S).expand(S, A, S),
+                      next_probs=T)
+
+
+def reference_soft_vi(mdp, r_sa, *, hard=False, iters=None):
+    """Soft (or hard) value iteration with plain Python loops over s, a, s'.
+
+    ``r_sa[s][a]`` is the state-action reward; terminal states have value 0 and no reward.
+    Returns ``V[s]``, ``Q[s][a]`` and ``pi[s][a]`` as nested lists.
+    """
+    S, A = mdp.num_states, mdp.num_actions
+    T = mdp.dense_transitions().tolist()
+    term = mdp.terminal.tolist()
+    g = mdp.gamma
+    iters = iters or int(math.log(1e-15) / math.log(g)) + 50
+
+    def backup(V):
+        Q = [[0.0 if term[s] else r_sa[s][a] for a in range(A)] for s in range(S)]
+        for s in range(S):
+            for a in range(A):
+                Q[s][a] += g * sum(T[s][a][t] * V[t] for t in range(S))
+        return Q
+
+    V = [0.0] * S
+    for _ in range(iters):
+        Q = backup(V)
+        for s in range(S):
+            if term[s]:
+                V[s] = 0.0
+            elif hard:
+                V[s] = max(Q[s])
+            else:
+                m = max(Q[s])
+                V[s] = m + math.log(sum(math.exp(q - m) for q in Q[s]))
+    Q = backup(V)
+    if hard:
+        pi = []
+        for s in range(S):
+            best = [a for a in range(A) if Q[s][a] >= max(Q[s]) - 1e-9]
+            pi.append([1.0 / len(best) if a in best else 0.0 for a in range(A)])
+    else:
+        pi = []
+        for s in range(S):
+            m = max(Q[s])
+            z = sum(math.exp(q - m) for q in Q[s])
+            pi.append([math.exp(Q[s][a] - m) / z for a in range(A)])
+    return V, Q, pi
+
+
+def _state_reward_lists(mdp, r):
+    return [[float(r[s])] * mdp.num_actions for s in range(mdp.num_states)]
+
+
+def _assert_matches_reference(mdp, res, ref, atol=1e-9):
+    V, Q, pi = (torch.tensor(x) for x in ref)
+    live = ~mdp.terminal
+    torch.testing.assert_close(res.V, V, rtol=0, atol=atol)
+    torch.testing.assert_close(res.Q[live], Q[live], rtol=0, atol=atol)
+    torch.testing.assert_close(res.policy[live], pi[live], rtol=0, atol=atol)
+
+
+# ------------------------------------------------------------------------------- soft VI
+
+
+@pytest.mark.parametrize("terminal", [(), (2,), (0, 5)])
+@pytest.mark.parametrize("grad", ["implicit", "unroll"])
+def test_soft_vi_matches_loop_reference(terminal, grad):
+    mdp = random_mdp(terminal=terminal, seed=len(terminal))
+    r = torch.randn(6, generator=torch.Generator().manual_seed(7))
+    res = soft_value_iteration(mdp, r, grad=grad)
+    _assert_matches_reference(mdp, res, reference_soft_vi(mdp, _state_reward_lists(mdp, r)))
+    assert (res.V[mdp.terminal] == 0).all()
+    torch.testing.assert_close(res.log_policy.exp(), res.policy)
+    torch.testing.assert_close(res.policy.sum(-1), torch.ones(6))
+    assert res.iterations > 1
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+@pytest.mark.parametrize("deterministic", [False, True])
+@pytest.mark.parametrize("grad", ["implicit", "unroll"])
+def test_soft_and_hard_vi_on_mdps_where_every_trajectory_ends(sparse, deterministic, grad):
+    mdp = dag_mdp(seed=3, sparse=sparse, deterministic=deterministic)
+    r = torch.randn(7, generator=torch.Generator().manual_seed(4))
+    ref_soft = reference_soft_vi(mdp, _state_reward_lists(mdp, r))
+    _assert_matches_reference(mdp, soft_value_iteration(mdp, r, grad=grad), ref_soft, atol=1e-12)
+    r_sa = torch.randn(7, 3, generator=torch.Generator().manual_seed(5))
+    res = soft_value_iteration(mdp, r_sa, state_action=True, grad=grad)
+    _assert_matches_reference(mdp, res, reference_soft_vi(mdp, r_sa.tolist()), atol=1e-12)
+    ref_hard = reference_soft_vi(mdp, _state_reward_lists(mdp, r), hard=True)
+    _assert_matches_reference(mdp, value_iteration(mdp, r), ref_hard, atol=1e-12)
+
+
+def test_soft_vi_satisfies_soft_bellman_equations():
+    mdp = random_mdp(terminal=(3,), seed=4)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(8))
+    res = soft_value_iteration(mdp, r)
+    T = mdp.dense_transitions()
+    live = ~mdp.terminal
+    Q = r[:, None] + mdp.gamma * torch.einsum("sat,t->sa", T, res.V)
+    torch.testing.assert_close(res.Q[live], Q[live], rtol=0, atol=1e-10)
+    torch.testing.assert_close(res.V[live], torch.logsumexp(Q, -1)[live], rtol=0, atol=1e-10)
+
+
+def test_soft_vi_state_action_rewards_match_reference():
+    mdp = random_mdp(terminal=(1,), seed=5)
+    r_sa = torch.randn(6, 3, generator=torch.Generator().manual_seed(9))
+    res = soft_value_iteration(mdp, r_sa, state_action=True)
+    _assert_matches_reference(mdp, res, reference_soft_vi(mdp, r_sa.tolist()))
+
+
+def test_state_action_reward_constant_in_a_equals_state_reward():
+    mdp = random_mdp(seed=6)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(10))
+    a = soft_value_iteration(mdp, r)
+    b = soft_value_iteration(mdp, r[:, None].expand(6, 3).clone(), state_action=True)
+    torch.testing.assert_close(a.V, b.V, rtol=0, atol=1e-12)
+    torch.testing.assert_close(a.policy, b.policy, rtol=0, atol=1e-12)
+
+
+def test_sparse_mdp_gives_same_soft_vi():
+    dense = random_mdp(terminal=(4,), seed=11)
+    sparse = random_mdp(terminal=(4,), seed=11, sparse=True)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(12))
+    a, b = soft_value_iteration(dense, r), soft_value_iteration(sparse, r)
+    torch.testing.assert_close(a.V, b.V, rtol=0, atol=1e-11)
+    torch.testing.assert_close(a.policy, b.policy, rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("grad", ["implicit", "unroll"])
+@pytest.mark.parametrize("state_action", [False, True])
+def test_batched_rewards_equal_one_by_one(grad, state_action):
+    mdp = random_mdp(terminal=(2,), seed=13)
+    shape = (4, 6, 3) if state_action else (4, 6)
+    R = torch.randn(*shape, generator=torch.Generator().manual_seed(14))
+    batch = soft_value_iteration(mdp, R, state_action=state_action, grad=grad)
+    assert batch.V.shape == (4, 6) and batch.policy.shape == (4, 6, 3)
+    for b in range(4):
+        one = soft_value_iteration(mdp, R[b], state_action=state_action, grad=grad)
+        torch.testing.assert_close(batch.V[b], one.V, rtol=0, atol=1e-10)
+        torch.testing.assert_close(batch.Q[b], one.Q, rtol=0, atol=1e-10)
+        torch.testing.assert_close(batch.policy[b], one.policy, rtol=0, atol=1e-10)
+
+
+def test_batched_rewards_with_two_batch_dims():
+    mdp = random_mdp(seed=15)
+    R = torch.randn(2, 3, 6, generator=torch.Generator().manual_seed(16))
+    res = soft_value_iteration(mdp, R)
+    assert res.V.shape == (2, 3, 6)
+    one = soft_value_iteration(mdp, R[1, 2])
+    torch.testing.assert_close(res.V[1, 2], one.V, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("scale", [1e4, -1e4])
+@pytest.mark.parametrize("grad", ["implicit", "unroll"])
+def test_soft_vi_is_stable_for_huge_rewards(scale, grad):
+    mdp = random_mdp(terminal=(5,), seed=17)
+    r = (scale * torch.randn(6, generator=torch.Generator().manual_seed(18))).requires_grad_()
+    res = soft_value_iteration(mdp, r, grad=grad)
+    for x in (res.V, res.Q, res.policy, res.log_policy[res.policy > 0]):
+        assert torch.isfinite(x).all()
+    # At this scale soft VI is hard VI up to the log(A) entropy terms.
+    hard = value_iteration(mdp, r.detach())
+    live = ~mdp.terminal
+    assert ((res.V - hard.V)[live] >= -1e-6).all()
+    assert ((res.V - hard.V)[live] <= math.log(3) / (1 - mdp.gamma) + 1e-6).all()
+    (g,) = torch.autograd.grad(res.V.sum(), r)
+    assert torch.isfinite(g).all()
+
+
+def test_soft_vi_large_rewards_match_reference():
+    mdp = random_mdp(terminal=(0,), seed=19)
+    r = 1e3 * torch.randn(6, generator=torch.Generator().manual_seed(20))
+    res = soft_value_iteration(mdp, r)
+    ref = reference_soft_vi(mdp, _state_reward_lists(mdp, r))
+    torch.testing.assert_close(res.V, torch.tensor(ref[0]), rtol=1e-12, atol=1e-8)
+
+
+@pytest.mark.parametrize("grad", ["implicit", "unroll"])
+def test_nonconvergence_raises_by_default(grad):
+    mdp = random_mdp(seed=21)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(22))
+    with pytest.raises(ConvergenceError, match="max_iter=5"):
+        soft_value_iteration(mdp, r, max_iter=5, grad=grad)
+
+
+@pytest.mark.parametrize("grad", ["implicit", "unroll"])
+def test_nonconvergence_warns_on_request(grad):
+    mdp = random_mdp(seed=21)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(22))
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        res = soft_value_iteration(mdp, r, max_iter=5, grad=grad, on_nonconvergence="warn")
+    assert res.iterations == 5
+    # Exactly five backups from V = 0.
+    ref = reference_soft_vi(mdp, _state_reward_lists(mdp, r), iters=5)
+    torch.testing.assert_close(res.V, torch.tensor(ref[0]), rtol=0, atol=1e-12)
+
+
+def test_converges_within_budget_without_warning(recwarn):
+    mdp = random_mdp(seed=21)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(22))
+    soft_value_iteration(mdp, r, on_nonconvergence="warn")
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_tolerance_controls_accuracy():
+    mdp = random_mdp(seed=23)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(24))
+    loose = soft_value_iteration(mdp, r, tol=1e-3)
+    tight = soft_value_iteration(mdp, r)
+    assert loose.iterations < tight.iterations
+    err = (loose.V - tight.V).abs().max().item()
+    assert 0 < err < 1e-3 * tight.V.abs().max().item() / (1 - mdp.gamma)
+
+
+def test_invalid_arguments():
+    mdp = random_mdp()
+    with pytest.raises(ValueError, match="grad"):
+        soft_value_iteration(mdp, torch.zeros(6), grad="magic")
+    with pytest.raises(ValueError, match="reward: expected shape"):
+        soft_value_iteration(mdp, torch.zeros(5))
+    with pytest.raises(ValueError, match="reward: with state_action=True"):
+        soft_value_iteration(mdp, torch.zeros(6), state_action=True)
+    with pytest.raises(ValueError, match="reward: contains NaN"):
+        soft_value_iteration(mdp, torch.tensor([0.0, float("nan"), 0, 0, 0, 0]))
+    with pytest.raises(TypeError, match="dtype"):
+        soft_value_iteration(mdp.to(dtype=torch.float32), torch.zeros(6))
+    with pytest.raises(ValueError, match="max_iter"):
+        soft_value_iteration(mdp, torch.zeros(6), max_iter=0)
+    with pytest.raises(ValueError, match="on_nonconvergence"):
+        soft_value_iteration(mdp, torch.zeros(6), max_iter=2, on_nonconvergence="shrug")
+
+
+def test_float32_mdp_runs_in_float32():
+    mdp = random_mdp(terminal=(1,), seed=25).to(dtype=torch.float32)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(26)).float()
+    res = soft_value_iteration(mdp, r)
+    assert res.V.dtype == torch.float32
+    ref = reference_soft_vi(mdp.to(dtype=torch.float64), _state_reward_lists(mdp, r.double()))
+    torch.testing.assert_close(res.V, torch.tensor(ref[0], dtype=torch.float32), rtol=0, atol=1e-4)
+
+
+# ------------------------------------------------------------------------------ hard VI
+
+
+@pytest.mark.parametrize("terminal", [(), (3,)])
+def test_value_iteration_matches_loop_reference(terminal):
+    mdp = random_mdp(terminal=terminal, seed=27)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(28))
+    res = value_iteration(mdp, r)
+    _assert_matches_reference(mdp, res, reference_soft_vi(mdp, _state_reward_lists(mdp, r), hard=True))
+    # The policy is greedy: deterministic here (no ties in a random MDP).
+    live = ~mdp.terminal
+    assert ((res.policy[live] == 0) | (res.policy[live] == 1)).all()
+    torch.testing.assert_close(res.log_policy, res.policy.log())
+
+
+def test_value_iteration_state_action_matches_reference():
+    mdp = random_mdp(terminal=(0,), seed=29)
+    r_sa = torch.randn(6, 3, generator=torch.Generator().manual_seed(30))
+    res = value_iteration(mdp, r_sa, state_action=True)
+    _assert_matches_reference(mdp, res, reference_soft_vi(mdp, r_sa.tolist(), hard=True))
+
+
+def test_value_iteration_splits_ties_uniformly():
+    # Actions 0 and 2 lead to the same next-state distribution, action 1 elsewhere.
+    # State 0 -> (a0, a2) state 1 (+1 reward), a1 state 2 (0 reward); 1 and 2 end in terminal 3.
+    T = torch.zeros(4, 3, 4)
+    T[0, 0, 1] = T[0, 2, 1] = T[0, 1, 2] = 1.0
+    T[1:, :, 3] = 1.0
+    phi = torch.tensor([[0.0], [1.0], [0.0], [0.0]])
+    mdp = TabularMDP(T, phi, 0.5, [1.0, 0, 0, 0], [False, False, False, True])
+    res = value_iteration(mdp, phi[:, 0])
+    torch.testing.assert_close(res.policy[0], torch.tensor([0.5, 0.0, 0.5]))
+    torch.testing.assert_close(res.policy[1], torch.ones(3) / 3)  # all actions equal there
+    torch.testing.assert_close(res.V, torch.tensor([0.5, 1.0, 0.0, 0.0]))
+    assert res.log_policy[0, 1] == -math.inf
+
+
+def test_value_iteration_batched_and_nonconvergence():
+    mdp = random_mdp(seed=31)
+    R = torch.randn(3, 6, generator=torch.Generator().manual_seed(32))
+    batch = value_iteration(mdp, R)
+    for b in range(3):
+        torch.testing.assert_close(batch.V[b], value_iteration(mdp, R[b]).V, rtol=0, atol=1e-10)
+    with pytest.raises(ConvergenceError):
+        value_iteration(mdp, R, max_iter=3)
+    with pytest.warns(RuntimeWarning):
+        value_iteration(mdp, R, max_iter=3, on_nonconvergence="warn")
+
+
+def test_soft_vi_upper_bounds_hard_vi():
+    # logsumexp >= max, so the soft value dominates the optimal one everywhere.
+    mdp = random_mdp(terminal=(2,), seed=33)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(34))
+    soft, hard = soft_value_iteration(mdp, r), value_iteration(mdp, r)
+    live = ~mdp.terminal
+    assert (soft.V[live] > hard.V[live]).all()
+    # Scaling the reward up sharpens the soft policy onto the hard one.
+    sharp = soft_value_iteration(mdp, 200 * r)
+    torch.testing.assert_close(sharp.policy[live], hard.policy[live], rtol=0, atol=1e-6)
