@@ -11,7 +11,17 @@ states set to zero (they absorb with value 0). Everything here is one of two lin
 ``method="dense"`` builds ``P_pi`` ``(..., S, S)`` and calls ``torch.linalg.solve``: exact and
 fast for small ``S``. ``method="iterative"`` runs the Neumann series with only
 :meth:`TabularMDP.expect_next` / :meth:`TabularMDP.push_forward`, never an ``(S, S)`` matrix: the
-choice for large or sparse MDPs. ``"auto"`` picks dense for dense MDPs with ``S <= 2048``.
+choice for large or sparse MDPs; it stops at a relative tolerance ``tol``.
+
+Structure exploited: when the MDP has a bounded :attr:`~torch_aitl.mdp.TabularMDP.depth` ``D``
+(every trajectory reaches a terminal state within ``D`` steps; the car world), ``P_pi^(D+1) = 0``
+and the series is finite. The iterative method then runs exactly ``D`` sweeps (exact, no stopping
+test, no host synchronisation), and on the sparse form each state is updated once, in order of
+depth (``O(S A K)`` work in all). ``"auto"`` picks this whenever the depth is bounded, else dense
+for dense MDPs with ``S <= 2048``, else the tolerance-based iteration.
+
+:func:`finite_horizon_occupancy` is the time-indexed counterpart for the policies of
+``soft_value_iteration(..., horizon=H)``.
 """
 
 from __future__ import annotations
@@ -39,8 +49,57 @@ def _pick(mdp: TabularMDP, method: str) -> str:
     if method not in ("auto", "dense", "iterative"):
         raise ValueError(f"method: expected 'auto', 'dense' or 'iterative', got {method!r}")
     if method == "auto":
-        return "dense" if (not mdp.is_sparse and mdp.num_states <= DENSE_LIMIT) else "iterative"
+        small_dense = not mdp.is_sparse and mdp.num_states <= DENSE_LIMIT
+        return "dense" if small_dense and mdp.depth is None else "iterative"
     return method
+
+
+def _exact_depth(mdp: TabularMDP, max_iter: int | None) -> int | None:
+    """The number of sweeps that solve exactly, if the MDP's depth is bounded (and within budget)."""
+    depth = mdp.depth
+    if depth is None or (max_iter is not None and depth > max_iter):
+        return None
+    return depth
+
+
+def _needs_grad(*tensors: Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _forward_layered(mdp: TabularMDP, policy: Tensor, rhs: Tensor) -> Tensor:
+    """``X = rhs + gamma P_pi X`` by one update per state, deepest last (see :class:`~torch_aitl.mdp.Layers`).
+
+    Terminal states come first in depth order and are never updated, so their policy rows need
+    no masking here.
+    """
+    L = mdp._layers()
+    A, K = L.shape
+    batch = torch.broadcast_shapes(policy.shape[:-2], rhs.shape[:-2])
+    X = rhs.index_select(-2, L.order).expand(*batch, *rhs.shape[-2:]).contiguous()  # (..., S, k), depth order
+    w = policy.transpose(-1, -2).index_select(-1, L.order)  # (..., A, S)
+    for k in range(1, L.depth + 1):
+        lo, hi = L.bounds[k], L.bounds[k + 1]
+        wk = w[..., lo:hi]
+        if L.probs[k] is not None:
+            wk = (wk.unsqueeze(-2) * L.probs[k]).flatten(-3, -2)  # (..., A*K, n)
+        nxt = X.index_select(-2, L.succ[k]).unflatten(-2, (A * K, hi - lo))  # (..., A*K, n, k)
+        X[..., lo:hi, :].add_((nxt * wk.unsqueeze(-1)).sum(-3), alpha=mdp.gamma)
+    return X.index_select(-2, L.inverse)
+
+
+def _transposed_layered(mdp: TabularMDP, policy: Tensor, rhs: Tensor) -> Tensor:
+    """``Y = rhs + gamma P_pi^T Y`` by pushing each state's final mass once, deepest first."""
+    L = mdp._layers()
+    batch = torch.broadcast_shapes(policy.shape[:-2], rhs.shape[:-1])
+    Y = rhs.index_select(-1, L.order).expand(*batch, rhs.shape[-1]).contiguous()  # (..., S), depth order
+    w = policy.transpose(-1, -2).index_select(-1, L.order)  # (..., A, S)
+    for k in range(L.depth, 0, -1):
+        lo, hi = L.bounds[k], L.bounds[k + 1]
+        mass = Y[..., None, lo:hi] * w[..., lo:hi]  # (..., A, n)
+        if L.probs[k] is not None:
+            mass = mass.unsqueeze(-2) * L.probs[k]  # (..., A, K, n)
+        Y.index_add_(-1, L.succ[k], mass.reshape(*batch, -1), alpha=mdp.gamma)
+    return Y.index_select(-1, L.inverse)
 
 
 def _max_iter(gamma: float, tol: float) -> int:
@@ -91,9 +150,17 @@ def solve_forward(
         batch = torch.broadcast_shapes(P.shape[:-2], rhs.shape[:-2])
         M = (eye - gamma * P).expand(*batch, *P.shape[-2:])
         return torch.linalg.solve(M, rhs.expand(*batch, *rhs.shape[-2:]))
+    weight = policy * mdp.nonterminal[:, None]  # (..., S, A)
+    depth = _exact_depth(mdp, max_iter)
+    if depth is not None:
+        if mdp._layers() is not None and not _needs_grad(policy, rhs):
+            return _forward_layered(mdp, policy, rhs)
+        X = rhs
+        for _ in range(depth):
+            X = rhs + gamma * (mdp.expect_next(X.transpose(-1, -2)) * weight.unsqueeze(-3)).sum(-1).transpose(-1, -2)
+        return X.expand(*torch.broadcast_shapes(weight.shape[:-2], rhs.shape[:-2]), *rhs.shape[-2:])
     tol = default_tol(rhs.dtype) if tol is None else tol
     max_iter = _max_iter(gamma, tol) if max_iter is None else max_iter
-    weight = policy * mdp.nonterminal[:, None]  # (..., S, A)
     X = rhs
     for _ in range(max_iter):
         nxt = mdp.expect_next(X.transpose(-1, -2))  # (..., k, S, A)
@@ -131,9 +198,17 @@ def solve_transposed(
         batch = torch.broadcast_shapes(P.shape[:-2], rhs.shape[:-1])
         M = (eye - gamma * P).transpose(-1, -2).expand(*batch, *P.shape[-2:])
         return torch.linalg.solve(M, rhs.expand(*batch, rhs.shape[-1]).unsqueeze(-1)).squeeze(-1)
+    weight = policy * mdp.nonterminal[:, None]
+    depth = _exact_depth(mdp, max_iter)
+    if depth is not None:
+        if mdp._layers() is not None and not _needs_grad(policy, rhs):
+            return _transposed_layered(mdp, policy, rhs)
+        Y = rhs
+        for _ in range(depth):
+            Y = rhs + gamma * mdp.push_forward(weight * Y.unsqueeze(-1))
+        return Y.expand(*torch.broadcast_shapes(weight.shape[:-2], rhs.shape[:-1]), rhs.shape[-1])
     tol = default_tol(rhs.dtype) if tol is None else tol
     max_iter = _max_iter(gamma, tol) if max_iter is None else max_iter
-    weight = policy * mdp.nonterminal[:, None]
     Y = rhs
     for _ in range(max_iter):
         new = rhs + gamma * mdp.push_forward(weight * Y.unsqueeze(-1))
@@ -220,3 +295,36 @@ def occupancy_from(
         ``(..., S)``.
     """
     return solve_transposed(mdp, policy, start * mdp.nonterminal, method=method, tol=tol) * mdp.nonterminal
+
+
+def finite_horizon_occupancy(mdp: TabularMDP, policy: Tensor, start: Tensor) -> Tensor:
+    """State distributions ``D[..., t, s] = P(s_t = s)`` of a time-indexed policy, ``t = 0 .. H``.
+
+    ``D_0 = start`` and ``D_{t+1}(s') = sum_{s,a} D_t(s) pi_t(a|s) T(s'|s,a)`` over non-terminal
+    ``s``; mass in a terminal state stays there. The discounted occupancy of the first ``H``
+    steps is ``sum_{t<H} gamma^t D_t`` (so ``mu = that @ phi``); imitation's
+    ``mce_occupancy_measures`` also counts the state after the last action,
+    ``sum_{t<=H} gamma^t D_t``.
+
+    Args:
+        policy: ``(..., H, S, A)``, e.g. ``soft_value_iteration(mdp, r, horizon=H).policy``.
+        start: ``(..., S)`` start distribution.
+
+    Returns:
+        ``(..., H + 1, S)``.
+    """
+    if policy.dim() < 3 or policy.shape[-2:] != (mdp.num_states, mdp.num_actions):
+        raise ValueError(
+            f"policy: expected a time-indexed (..., H, S, A) policy with S, A = {mdp.num_states}, {mdp.num_actions}, "
+            f"got {tuple(policy.shape)}"
+        )
+    if start.shape[-1:] != (mdp.num_states,):
+        raise ValueError(f"start: expected (..., S) with S = {mdp.num_states}, got {tuple(start.shape)}")
+    batch = torch.broadcast_shapes(policy.shape[:-3], start.shape[:-1])
+    cur = start.expand(*batch, mdp.num_states)
+    stay = mdp.terminal.to(policy.dtype)
+    dists = [cur]
+    for t in range(policy.shape[-3]):
+        cur = mdp.push_forward(cur.unsqueeze(-1) * policy[..., t, :, :] * mdp.nonterminal[:, None]) + cur * stay
+        dists.append(cur)
+    return torch.stack(dists, dim=-2)

@@ -151,7 +151,7 @@ class TabularMDP:
         if bad.any():
             s, a = torch.nonzero(bad)[0].tolist()
             field = "transitions" if transitions is not None else "next_probs"
-            raise ValueError(f"{field}[{s}, {a}] sums to {row_sums[s, a].item():.6g}, expected 1")
+            raise ValueError(f"{field}[{s}, {a}] sums to {row_sums[s, a].item():.10g}, expected 1")
         self.num_actions = int(row_sums.shape[1])
         if self.num_actions == 0:
             raise ValueError("transitions: expected at least one action, got A = 0")
@@ -171,7 +171,7 @@ class TabularMDP:
         if not torch.isfinite(p0).all() or (p0 < 0).any():
             raise ValueError("initial: start probabilities must be finite and >= 0")
         if abs(p0.sum().item() - 1.0) > atol:
-            raise ValueError(f"initial: sums to {p0.sum().item():.6g}, expected 1")
+            raise ValueError(f"initial: sums to {p0.sum().item():.10g}, expected 1")
 
         if terminal is None:
             term = torch.zeros(S, dtype=torch.bool, device=device)
@@ -222,6 +222,9 @@ class TabularMDP:
     def to(self, dtype: torch.dtype | None = None, device: Any = None) -> "TabularMDP":
         """A copy in another dtype and/or on another device."""
         kw: dict[str, Any] = dict(dtype=dtype or self.dtype, device=device or self.device)
+        if self.dtype in (torch.float16, torch.bfloat16, torch.float32):
+            # Rows valid at the source precision must stay valid when up-cast to float64.
+            kw["atol"] = 1e-4
         if self.is_sparse:
             return TabularMDP(
                 None, self.features, self.gamma, self.initial, self.terminal,
@@ -249,12 +252,16 @@ class TabularMDP:
         Returns:
             ``(..., S, A)``.
         """
+        S, A = self.num_states, self.num_actions
         if self.transitions is not None:
-            S, A = self.num_states, self.num_actions
             flat = values.reshape(-1, S)  # (B, S)
             out = flat @ self.transitions.reshape(S * A, S).T  # (B, S*A)
             return out.reshape(*values.shape[:-1], S, A)
-        return (values[..., self.next_states] * self.next_probs).sum(-1)
+        succ = self._successors()
+        if succ is not None:  # deterministic: a gather, nothing to weigh
+            return values.index_select(-1, succ).unflatten(-1, (S, A))
+        nxt = values.index_select(-1, self.next_states.reshape(-1)).unflatten(-1, self.next_states.shape)
+        return (nxt * self.next_probs).sum(-1)
 
     def push_forward(self, mass: Tensor) -> Tensor:
         """``sum_{s,a} mass[..., s, a] T(s'|s,a)``: where state-action mass goes next.
@@ -270,10 +277,12 @@ class TabularMDP:
             flat = mass.reshape(-1, S * A)
             return (flat @ self.transitions.reshape(S * A, S)).reshape(*mass.shape[:-2], S)
         batch = mass.shape[:-2]
-        contrib = (mass[..., None] * self.next_probs).reshape(*batch, -1)  # (..., S*A*K)
-        out = torch.zeros(*batch, S, dtype=contrib.dtype, device=contrib.device)
-        index = self.next_states.reshape(-1).expand(*batch, -1)
-        return out.scatter_add_(-1, index, contrib)
+        out = torch.zeros(*batch, S, dtype=mass.dtype, device=mass.device)
+        succ = self._successors()
+        if succ is not None:
+            return out.index_add_(-1, succ, mass.reshape(*batch, S * A))
+        contrib = (mass.unsqueeze(-1) * self.next_probs).reshape(*batch, -1)  # (..., S*A*K)
+        return out.index_add_(-1, self.next_states.reshape(-1), contrib)
 
     def policy_matrix(self, policy: Tensor) -> Tensor:
         """Dense ``P_pi[s, s'] = sum_a pi(a|s) T(s'|s,a)`` with terminal rows zeroed.
@@ -302,3 +311,155 @@ class TabularMDP:
         """Whether every ``(s, a)`` has a single successor with probability 1."""
         probs = self.transitions if self.transitions is not None else self.next_probs
         return bool((probs.amax(-1) > 1 - 1e-9).all())
+
+    # ------------------------------------------------------------- structure
+    # Facts about the transition graph that the solvers exploit, computed once on first use and
+    # cached on the instance (the arrays of a TabularMDP are not meant to be changed in place).
+
+    #: Longest trajectory (in steps) that :attr:`depth` looks for before it gives up (``None``).
+    DEPTH_LIMIT = 4096
+
+    @property
+    def depth(self) -> int | None:
+        """The most steps any trajectory takes before it enters a terminal state; ``None`` if unbounded.
+
+        ``None`` when some trajectory can stay among non-terminal states forever (a cycle with
+        positive probability), or takes more than :attr:`DEPTH_LIMIT` steps. When ``depth = D`` is
+        an integer, ``P_pi^(D+1) = 0`` for every policy (terminal rows zeroed), so ``D`` sweeps of
+        (soft) value iteration or policy evaluation from zero are *exact*: the solvers then run
+        exactly ``D`` sweeps with no convergence test, and on the sparse form each state is
+        updated once, in order of its depth. The car world has ``depth = rows``.
+        """
+        if "_depth" not in self.__dict__:
+            self._find_depths()
+        return self._depth
+
+    def state_depths(self) -> Tensor | None:
+        """``(S,)`` long: steps from each state to a terminal state along the longest path (0 at terminals).
+
+        ``None`` when :attr:`depth` is ``None``.
+        """
+        if "_depth" not in self.__dict__:
+            self._find_depths()
+        return self._state_depth
+
+    def _reaches(self, mask: Tensor, support: Tensor | None) -> Tensor:
+        """``(S,)`` bool: states with some action and successor of positive probability in ``mask``.
+
+        ``support``: the successors with positive probability, flattened (sparse form only).
+        """
+        S, A = self.num_states, self.num_actions
+        if self.transitions is not None:
+            hit = (self.transitions.reshape(S * A, S) @ mask.to(self.dtype)).reshape(S, A) > 0
+            return hit.any(-1)
+        padded = torch.cat([mask, mask.new_zeros(1)])
+        return padded.index_select(0, support).reshape(S, -1).any(-1)
+
+    @torch.no_grad()
+    def _find_depths(self) -> None:
+        # alive_k: states from which some path of k steps visits only non-terminal states at
+        # steps 0 .. k-1 (P_pi^k has a non-zero row there). The sets shrink; the first empty one
+        # gives the depth, a repeated non-empty one proves a cycle.
+        nonterminal = ~self.terminal
+        support = None
+        if self.is_sparse:  # padding slots (probability 0) point at a state that can never be reached
+            support = self._successors()
+            if support is None:  # probability-0 slots point one past the end, at a state never alive
+                support = torch.where(self.next_probs > 0, self.next_states, self.num_states).reshape(-1)
+        alive = nonterminal.clone()
+        depth_of = torch.zeros(self.num_states, dtype=torch.long, device=self.device)
+        depth = None
+        for k in range(self.DEPTH_LIMIT + 1):
+            if not bool(alive.any()):
+                depth = k
+                break
+            depth_of += alive
+            nxt = nonterminal & self._reaches(alive, support)
+            if torch.equal(nxt, alive):
+                break
+            alive = nxt
+        self._depth = depth
+        self._state_depth = depth_of if depth is not None else None
+
+    def _successors(self) -> Tensor | None:
+        """``(S*A,)`` the single successor of every ``(s, a)`` when the sparse form is deterministic."""
+        if "_succ" not in self.__dict__:
+            succ = None
+            if self.next_probs is not None:
+                one = self.next_probs == 1
+                if bool(((one | (self.next_probs == 0)).all() & (one.sum(-1) == 1).all())):
+                    succ = self.next_states.gather(-1, one.to(torch.uint8).argmax(-1, keepdim=True)).reshape(-1)
+            self._succ = succ
+        return self._succ
+
+    def _expect_next_t(self, values: Tensor) -> Tensor:
+        """:meth:`expect_next` action-major: ``(..., A, S)`` (sparse form only)."""
+        if "_succ_t" not in self.__dict__:
+            succ = self._successors()
+            if succ is not None:
+                self._succ_t, self._probs_t = succ.reshape(-1, self.num_actions).T.reshape(-1), None
+            else:
+                self._succ_t = self.next_states.permute(1, 2, 0).reshape(-1)  # (A, K, S)
+                self._probs_t = self.next_probs.permute(1, 2, 0).contiguous()
+        S, A = self.num_states, self.num_actions
+        nxt = values.index_select(-1, self._succ_t)
+        if self._probs_t is None:
+            return nxt.unflatten(-1, (A, S))
+        return (nxt.unflatten(-1, self._probs_t.shape) * self._probs_t).sum(-2)
+
+    def _layers(self) -> "Layers | None":
+        """The sparse form re-indexed by depth, for the solvers' one-update-per-state sweeps."""
+        if "_layered" not in self.__dict__:
+            self._layered = Layers.build(self) if self.is_sparse and self.depth is not None else None
+        return self._layered
+
+
+class Layers:
+    """A sparse, bounded-depth MDP with its states sorted by depth (terminal states first).
+
+    In the sorted order the states of depth ``k`` are the slice ``bounds[k] : bounds[k + 1]``
+    and all their successors lie in earlier slices, so a backward sweep over ``k = 1 .. D``
+    computes each value once, from final values. Per-layer arrays are action-major (``(A, K, n)``)
+    so that sums over actions and successors are reductions over outer, vectorised dimensions.
+    Attributes:
+
+    * ``order (S,)``: sorted position -> state; ``inverse (S,)``: state -> sorted position.
+    * ``bounds``: ``D + 2`` slice boundaries (python ints).
+    * ``succ[k]``: the successors of slice ``k`` in sorted positions, ``(A, K, n)`` flattened.
+    * ``probs[k]``: their probabilities ``(A, K, n)``, or ``None`` when deterministic (K = 1).
+    * ``shape``: ``(A, K)``.
+    """
+
+    def __init__(self, order, inverse, bounds, succ, probs, shape):
+        self.order, self.inverse, self.bounds, self.succ, self.probs, self.shape = order, inverse, bounds, succ, probs, shape
+
+    @staticmethod
+    @torch.no_grad()
+    def build(mdp: TabularMDP) -> "Layers":
+        depth_of = mdp.state_depths()
+        D = mdp.depth
+        order = torch.argsort(depth_of, stable=True)
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(order.numel(), device=order.device)
+        counts = torch.bincount(depth_of, minlength=D + 1).tolist()
+        bounds = [0]
+        for c in counts:
+            bounds.append(bounds[-1] + c)
+        A = mdp.num_actions
+        det = mdp._successors()
+        if det is not None:
+            nxt, probs = inverse[det.reshape(-1, A, 1)], None  # (S, A, 1)
+        else:
+            nxt, probs = inverse[mdp.next_states], mdp.next_probs
+        K = nxt.shape[-1]
+        nxt, probs = nxt[order].permute(1, 2, 0), None if probs is None else probs[order].permute(1, 2, 0)  # (A, K, S)
+        succ, prob = [None], [None]
+        for k in range(1, D + 1):
+            lo, hi = bounds[k], bounds[k + 1]
+            succ.append(nxt[..., lo:hi].reshape(-1))
+            prob.append(None if probs is None else probs[..., lo:hi].contiguous())
+        return Layers(order, inverse, bounds, succ, prob, (A, K))
+
+    @property
+    def depth(self) -> int:
+        return len(self.bounds) - 2

@@ -64,11 +64,13 @@ def _state_action_reward(mdp: TabularMDP, reward: Tensor, state_action: bool) ->
             raise ValueError(
                 f"reward: expected shape (..., S) = (..., {S}) (pass state_action=True for (..., S, A)), got {tuple(reward.shape)}"
             )
-        r = reward.unsqueeze(-1).expand(*reward.shape, A)
     if not reward.is_floating_point():
         raise TypeError(f"reward: expected a floating tensor, got {reward.dtype}")
     if not torch.isfinite(reward).all():
         raise ValueError("reward: contains NaN or inf")
+    if not state_action:
+        # A broadcast view (stride 0 over actions): the solvers recognise it and never build (S, A).
+        return (reward * mdp.nonterminal).unsqueeze(-1).expand(*reward.shape, A)
     return r * mdp.nonterminal[:, None]
 
 
@@ -79,14 +81,32 @@ def soft_bellman_backup(mdp: TabularMDP, r_sa: Tensor, V: Tensor) -> tuple[Tenso
     return Q, V_new
 
 
-def _fixed_point(mdp: TabularMDP, r_sa: Tensor, tol: float, max_iter: int, on_nonconvergence: str) -> tuple[Tensor, int]:
+def _fixed_point(
+    mdp: TabularMDP, r_sa: Tensor, tol: float, max_iter: int, on_nonconvergence: str, *, unroll: bool = False
+) -> tuple[Tensor, int]:
     # Differentiable when called with grad enabled (grad="unroll"); the stopping test is not.
+    # Unrolled, the gradient is that of the last iterate, and V converging does not mean its
+    # derivative has (from V* = V_0 = 0 the first sweep changes nothing and dV/dr would be I).
+    # So also track D = dV/dc for a constant reward shift c, D_k = 1 + gamma P_pi D_{k-1}: P_pi
+    # is nonnegative, so D's steps bound those of the derivative along every direction.
+    depth = mdp.depth
+    if depth is not None and depth <= max_iter:
+        # Bounded depth: `depth` backups from 0 are exact, values and (unrolled) derivatives alike.
+        return _exact_soft_values(mdp, r_sa, depth), depth
     V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
+    D = torch.zeros_like(V) if unroll else None
     for it in range(1, max_iter + 1):
-        _, V_new = soft_bellman_backup(mdp, r_sa, V)
+        Q, V_new = soft_bellman_backup(mdp, r_sa, V)
         step = (V_new - V).detach().abs().amax()
         V = V_new
-        if step <= tol * V.detach().abs().amax().clamp_min(1.0):
+        done = bool(step <= tol * V.detach().abs().amax().clamp_min(1.0))
+        if unroll:
+            with torch.no_grad():
+                pi = torch.softmax(Q, dim=-1)
+                D_new = (1 + mdp.gamma * (pi * mdp.expect_next(D)).sum(-1)) * mdp.nonterminal
+                done = done and bool((D_new - D).abs().amax() <= tol * D_new.abs().amax().clamp_min(1.0))
+                D = D_new
+        if done:
             return V, it
     _report(
         f"soft value iteration did not converge: tol={tol} not reached within max_iter={max_iter} iterations "
@@ -96,6 +116,61 @@ def _fixed_point(mdp: TabularMDP, r_sa: Tensor, tol: float, max_iter: int, on_no
     return V, max_iter
 
 
+def _exact_soft_values(mdp: TabularMDP, r_sa: Tensor, depth: int) -> Tensor:
+    """``V (..., S)`` after ``depth`` soft backups from 0: the fixed point of an MDP of that depth.
+
+    On the sparse form without autograd, each state is backed up once, deepest last
+    (:class:`~torch_aitl.mdp.Layers`): ``O(S A K)`` work instead of ``O(depth S A K)``, and no
+    host synchronisation. Otherwise ``depth`` full (differentiable) sweeps.
+    """
+    layers = mdp._layers()
+    if layers is None or (torch.is_grad_enabled() and r_sa.requires_grad):
+        V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
+        for _ in range(depth):
+            _, V = soft_bellman_backup(mdp, r_sa, V)
+        return V
+    A, K = layers.shape
+    # Action-major and in depth order: (..., A, S), or (..., 1, S) for a state reward.
+    r = (r_sa[..., :1] if r_sa.stride(-1) == 0 else r_sa).transpose(-1, -2).index_select(-1, layers.order)
+    V = torch.zeros(r.shape[:-2] + r.shape[-1:], dtype=r.dtype, device=r.device)
+    for k in range(1, depth + 1):
+        lo, hi = layers.bounds[k], layers.bounds[k + 1]
+        nxt = V.index_select(-1, layers.succ[k])
+        if layers.probs[k] is None:
+            nxt = nxt.unflatten(-1, (A, hi - lo))
+        else:
+            nxt = (nxt.unflatten(-1, (A, K, hi - lo)) * layers.probs[k]).sum(-2)
+        V[..., lo:hi] = torch.logsumexp(torch.add(r[..., lo:hi], nxt, alpha=mdp.gamma), dim=-2)
+    return V.index_select(-1, layers.inverse)
+
+
+def _outputs(mdp: TabularMDP, r_sa: Tensor, V: Tensor) -> tuple[Tensor, Tensor]:
+    """``Q`` and ``log_policy`` ``(..., S, A)``: one (differentiable) backup of ``V``.
+
+    On the sparse form they are computed action-major (softmax over an outer dimension is
+    vectorised; over a trailing dimension of 3 it is not) and returned as ``(..., S, A)`` views.
+    """
+    if not mdp.is_sparse:
+        Q, _ = soft_bellman_backup(mdp, r_sa, V)
+        return Q, torch.log_softmax(Q, dim=-1)
+    Qt = torch.add(r_sa.transpose(-1, -2), mdp._expect_next_t(V), alpha=mdp.gamma)  # (..., A, S)
+    return Qt.transpose(-1, -2), torch.log_softmax(Qt, dim=-2).transpose(-1, -2)
+
+
+def _finite_horizon(mdp: TabularMDP, r_sa: Tensor, horizon: int) -> SoftVIResult:
+    """Time-indexed soft backups ``V_H = 0``, ``Q_t = r + gamma T V_{t+1}``, ``V_t = logsumexp_a Q_t``."""
+    V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
+    Qs, Vs = [], []
+    for _ in range(horizon):
+        Q, V = soft_bellman_backup(mdp, r_sa, V)
+        Qs.append(Q)
+        Vs.append(V)
+    Q = torch.stack(Qs[::-1], dim=-3)  # (..., H, S, A)
+    V = torch.stack(Vs[::-1], dim=-2)  # (..., H, S)
+    log_policy = torch.log_softmax(Q, dim=-1)
+    return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=horizon)
+
+
 class _ImplicitSoftVI(torch.autograd.Function):
     """``V*(r)`` with the implicit-function-theorem backward (adjoint solve at the fixed point)."""
 
@@ -103,17 +178,17 @@ class _ImplicitSoftVI(torch.autograd.Function):
     def forward(ctx, r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method):
         with torch.no_grad():
             V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence)
-            Q, _ = soft_bellman_backup(mdp, r_sa, V)
-            policy = torch.softmax(Q, dim=-1)
         ctx.mdp, ctx.tol, ctx.method = mdp, tol, adjoint_method
-        ctx.save_for_backward(policy)
+        ctx.save_for_backward(r_sa, V)
         ctx.iters = iters
         return V, torch.tensor(iters)
 
     @staticmethod
     def backward(ctx, grad_V, _grad_iters):
-        (policy,) = ctx.saved_tensors
+        r_sa, V = ctx.saved_tensors
         mdp = ctx.mdp
+        with torch.no_grad():  # the policy at the fixed point, recomputed: forward-only calls never need it
+            policy = _outputs(mdp, r_sa, V)[1].exp()
         u = solve_transposed(mdp, policy, grad_V * mdp.nonterminal, method=ctx.method, tol=ctx.tol)
         grad_r = policy * (u * mdp.nonterminal).unsqueeze(-1)
         return grad_r, None, None, None, None, None
@@ -129,6 +204,7 @@ def soft_value_iteration(
     grad: str = "implicit",
     on_nonconvergence: str = "raise",
     adjoint_method: str = "auto",
+    horizon: int | None = None,
 ) -> SoftVIResult:
     """Soft value iteration for one or many rewards at once.
 
@@ -141,12 +217,24 @@ def soft_value_iteration(
             1e-6 otherwise), scaled by ``max(1, max |V|)`` so large rewards stop too.
         max_iter: iteration budget.
         grad: ``"implicit"`` (adjoint solve at the fixed point) or ``"unroll"`` (autograd through
-            the iterations).
+            the iterations, run until their derivative has converged too).
         on_nonconvergence: ``"raise"`` (:class:`ConvergenceError`), ``"warn"`` or ``"ignore"``.
         adjoint_method: solver for the implicit backward (``"auto"``, ``"dense"``, ``"iterative"``).
+        horizon: ``None`` (default) for the infinite-horizon fixed point. An integer ``H`` gives
+            the finite-horizon, time-indexed solution instead: ``V_H = 0``,
+            ``Q_t(s, a) = r(s, a) + gamma sum_s' T(s'|s,a) V_{t+1}(s')``, ``V_t = logsumexp_a Q_t``
+            for ``t = H-1 .. 0`` (``H - t`` steps to go; imitation's ``mce_partition_fh``).
+            Gradients then flow by autograd through the ``H`` backups (exact); ``tol``,
+            ``max_iter``, ``grad`` and ``adjoint_method`` do not apply.
+
+    On an MDP of bounded :attr:`~torch_aitl.mdp.TabularMDP.depth` ``D`` (every trajectory reaches
+    a terminal state within ``D`` steps, as in the car world) the fixed point is reached exactly
+    after ``D`` backups; those are run without a stopping test and ``iterations == D``.
 
     Returns:
-        :class:`SoftVIResult` with ``V (..., S)``, ``Q``, ``policy``, ``log_policy`` ``(..., S, A)``.
+        :class:`SoftVIResult` with ``V (..., S)``, ``Q``, ``policy``, ``log_policy`` ``(..., S, A)``;
+        with ``horizon=H``, time-indexed ``V (..., H, S)`` and ``Q``, ``policy``, ``log_policy``
+        ``(..., H, S, A)`` (``[..., t, s, a]``: at time ``t``).
     """
     if grad not in ("implicit", "unroll"):
         raise ValueError(f"grad: expected 'implicit' or 'unroll', got {grad!r}")
@@ -155,14 +243,20 @@ def soft_value_iteration(
     r_sa = _state_action_reward(mdp, reward, state_action)
     if r_sa.dtype != mdp.dtype:
         raise TypeError(f"reward: dtype {r_sa.dtype} differs from the MDP's {mdp.dtype}; convert one of them")
+    if horizon is not None:
+        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon: expected a positive number of steps (or None for infinite), got {horizon!r}")
+        return _finite_horizon(mdp, r_sa, int(horizon))
     tol = default_tol(r_sa.dtype) if tol is None else float(tol)
-    if grad == "implicit":
+    if not (torch.is_grad_enabled() and r_sa.requires_grad):  # nothing to differentiate
+        with torch.no_grad():
+            V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence)
+    elif grad == "implicit":
         V, iters = _ImplicitSoftVI.apply(r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method)
         iters = int(iters)
     else:
-        V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence)
-    Q, _ = soft_bellman_backup(mdp, r_sa, V)
-    log_policy = torch.log_softmax(Q, dim=-1)
+        V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, unroll=True)
+    Q, log_policy = _outputs(mdp, r_sa, V)
     return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=iters)
 
 
@@ -183,15 +277,21 @@ def value_iteration(
     r_sa = _state_action_reward(mdp, reward, state_action).detach()
     tol = default_tol(r_sa.dtype) if tol is None else float(tol)
     V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
-    for it in range(1, max_iter + 1):
-        Q = r_sa + mdp.gamma * mdp.expect_next(V)
-        V_new = Q.amax(-1) * mdp.nonterminal
-        step = (V_new - V).abs().amax()
-        V = V_new
-        if step <= tol * V.abs().amax().clamp_min(1.0):
-            break
+    depth = mdp.depth
+    if depth is not None and depth <= max_iter:  # exact after `depth` backups
+        for _ in range(depth):
+            V = (r_sa + mdp.gamma * mdp.expect_next(V)).amax(-1) * mdp.nonterminal
+        it = depth
     else:
-        _report(f"value iteration did not converge within max_iter={max_iter}", on_nonconvergence)
+        for it in range(1, max_iter + 1):
+            Q = r_sa + mdp.gamma * mdp.expect_next(V)
+            V_new = Q.amax(-1) * mdp.nonterminal
+            step = (V_new - V).abs().amax()
+            V = V_new
+            if step <= tol * V.abs().amax().clamp_min(1.0):
+                break
+        else:
+            _report(f"value iteration did not converge within max_iter={max_iter}", on_nonconvergence)
     Q = r_sa + mdp.gamma * mdp.expect_next(V)
     scale = Q.abs().amax(-1, keepdim=True).clamp_min(1.0)
     best = Q >= Q.amax(-1, keepdim=True) - 1e-9 * scale

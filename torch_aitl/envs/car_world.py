@@ -13,6 +13,17 @@ row has none, so ``car1 = ped1 = 0`` there).
 
 Lane contents are a list of :class:`LaneSpec` (defaults in :data:`DEFAULT_LANES`), drawn once
 from a seeded generator; the start cell ``(row 0, column a)`` is always left as the base type.
+
+Scale: ``lanes_per_task = n`` gives every task ``n`` lanes, each drawn independently from the
+task's spec, so one world spans the paper's 161 states (``n = 1``) to about a million
+(``n = 6250``: ``8 * 6250 * 20 + 1 = 1,000,001`` states). Lane ``l`` belongs to task
+``l % num_tasks``: the first ``num_tasks`` lanes are exactly the ``n = 1`` world (same seed, same
+draw), and ``start_states[k]`` is task ``k``'s first start cell. P0 is uniform over all lanes.
+
+Transitions are built in the sparse successor form by default (``sparse=True``: ``K = 1``
+successor per ``(s, a)`` when deterministic, ``K = 3`` with slip), so planning and evaluation
+never build the ``(S, A, S)`` tensor; ``sparse=False`` gives the dense form
+(``mdp.dense_transitions()`` builds it from either).
 """
 
 from __future__ import annotations
@@ -124,6 +135,45 @@ def draw_layout(lanes: Sequence[Any], rows: int, rng: np.random.Generator) -> np
     return layout
 
 
+def draw_copies(lanes: Sequence[Any], rows: int, copies: int, rng: np.random.Generator) -> np.ndarray:
+    """``(copies, L, rows, 2)``: ``copies`` independent draws of every lane, vectorised over copies.
+
+    Same distribution as :func:`draw_layout` (which validates the specs), different stream use.
+    """
+    out = np.zeros((copies, len(lanes), rows, 2), dtype=np.int64)
+    for k, raw in enumerate(lanes):
+        lane = _as_spec(raw, LaneSpec)
+        layout = out[:, k]  # (n, rows, 2) view
+        for c, kind in enumerate(lane.columns):
+            layout[:, :, c] = CELL_TYPES.index(kind)
+        eligible = np.ones((copies, rows, 2), dtype=bool)
+        eligible[:, 0, 0] = False
+        objects = [_as_spec(o, ObjectSpec) for o in lane.objects]
+        u = rng.random((copies, rows, 2))
+        lo = 0.0
+        for o in objects:
+            if o.prob is None:
+                continue
+            cols = np.array([c in o.columns for c in COLUMNS])
+            hit = (u >= lo) & (u < lo + o.prob) & eligible & cols
+            layout[hit] = CELL_TYPES.index(o.type)
+            eligible &= ~hit
+            lo += o.prob
+        for o in objects:
+            if o.count is None or o.count == 0:
+                continue
+            cols = np.array([c in o.columns for c in COLUMNS])
+            ok = (eligible & cols).reshape(copies, -1)
+            if (ok.sum(-1) < o.count).any():
+                raise ValueError(f"lanes[{k}].objects ({o.type}): count {o.count} exceeds the eligible cells of some lane")
+            keys = np.where(ok, rng.random(ok.shape), np.inf)
+            pick = np.argsort(keys, axis=-1, kind="stable")[:, : o.count]  # a uniform subset per copy
+            rows_idx = np.arange(copies)[:, None]
+            layout.reshape(copies, -1)[rows_idx, pick] = CELL_TYPES.index(o.type)
+            eligible.reshape(copies, -1)[rows_idx, pick] = False
+    return out
+
+
 @dataclass
 class CarWorld:
     """The car world: its MDP, layout and true reward.
@@ -134,8 +184,9 @@ class CarWorld:
         feature_names: the 10 feature names, in the paper's order.
         true_weights: ``(d,)`` Table 1 (L1-normalised unless ``normalize_weights=False``).
         true_weights_unnormalized: ``(d,)`` Table 1 as printed.
-        start_states: ``(L,)`` the bottom-left cell of each lane.
-        lane_names: names of the lanes.
+        start_states: ``(L,)`` the bottom-left cell of each lane (``start_states[k]``, ``k <
+            num_tasks``: task ``k``'s first lane).
+        lane_names: names of the tasks (one per lane spec); ``L = len(lane_names) * lanes_per_task``.
     """
 
     mdp: TabularMDP
@@ -149,6 +200,18 @@ class CarWorld:
     @property
     def num_lanes(self) -> int:
         return int(self.layout.shape[0])
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.lane_names)
+
+    @property
+    def lanes_per_task(self) -> int:
+        return self.num_lanes // self.num_tasks
+
+    def task_lanes(self, task: int) -> Tensor:
+        """``(lanes_per_task,)`` start states of every lane of ``task``."""
+        return self.start_states[task :: self.num_tasks]
 
     @property
     def rows(self) -> int:
@@ -170,9 +233,9 @@ class CarWorld:
     def task_of(self, state) -> Tensor | int:
         """The lane (task) of ``state`` (int or tensor); ``-1`` for the terminal state."""
         if isinstance(state, Tensor):
-            return torch.where(state >= self.terminal_state, -1, state // (2 * self.rows))
+            return torch.where(state >= self.terminal_state, -1, (state // (2 * self.rows)) % self.num_tasks)
         state = int(state)
-        return -1 if state >= self.terminal_state else state // (2 * self.rows)
+        return -1 if state >= self.terminal_state else (state // (2 * self.rows)) % self.num_tasks
 
     def reward(self, weights: Tensor | None = None) -> Tensor:
         """``(..., S)`` linear reward ``<w, phi(s)>`` (default: the true weights)."""
@@ -201,7 +264,7 @@ class CarWorld:
         ``<`` / ``^`` / ``>`` the action taken on the path (as Figure 1's blue arrows).
         """
         marks = self.greedy_paths(policy) if policy is not None else -np.ones_like(self.layout)
-        header = "   " + " ".join(f"T{k:<4d}" for k in range(self.num_lanes))
+        header = "   " + " ".join(f"T{k:<3d}" for k in range(self.num_lanes))
         lines = [header]
         for row in reversed(range(self.rows)):
             cells = []
@@ -213,7 +276,7 @@ class CarWorld:
                     pair += sym + (_ARROW[int(m)] if m >= 0 else " ")
                 cells.append(pair)
             lines.append(f"{row:2d} " + " ".join(cells))
-        lines.append("   " + " ".join("a b  " for _ in range(self.num_lanes)))
+        lines.append("   " + " ".join("a b " for _ in range(self.num_lanes)))
         return "\n".join(lines)
 
     def __str__(self) -> str:
@@ -250,6 +313,29 @@ def car_transitions(lanes: int, rows: int, slip: float = 0.0) -> np.ndarray:
     return (1 - slip) * det + slip * det.mean(axis=1, keepdims=True)
 
 
+def car_successors(lanes: int, rows: int, slip: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The sparse successor form of :func:`car_transitions`: ``next_states``, ``next_probs`` ``(S, 3, K)``.
+
+    ``K = 1`` when ``slip == 0``; else ``K = 3``: slot ``j`` is where action ``j`` leads, with
+    probability ``slip / 3 + (1 - slip) [j == a]`` (slots may name the same cell; they add up).
+    """
+    if not 0.0 <= slip <= 1.0:
+        raise ValueError(f"slip: expected a probability in [0, 1], got {slip}")
+    S = lanes * rows * 2 + 1
+    s = np.arange(S - 1)
+    lane, row, col = s // (2 * rows), (s // 2) % rows, s % 2
+    det = np.empty((S, len(ACTIONS)), dtype=np.int64)
+    for a, new_col in enumerate((np.zeros_like(col), col, np.ones_like(col))):
+        det[:-1, a] = np.where(row + 1 < rows, lane * 2 * rows + (row + 1) * 2 + new_col, S - 1)
+    det[-1] = S - 1
+    if slip == 0.0:
+        return det[:, :, None], np.ones((S, len(ACTIONS), 1))
+    A = len(ACTIONS)
+    nxt = np.broadcast_to(det[:, None, :], (S, A, A)).copy()
+    prob = np.full((S, A, A), slip / A) + (1 - slip) * np.eye(A)[None]
+    return nxt, prob
+
+
 def make_car_world(
     seed: int = 0,
     *,
@@ -261,6 +347,8 @@ def make_car_world(
     weights: Sequence[float] | None = None,
     dtype: torch.dtype = torch.float64,
     device: Any = "cpu",
+    lanes_per_task: int = 1,
+    sparse: bool = True,
 ) -> CarWorld:
     """Build the car world.
 
@@ -273,21 +361,37 @@ def make_car_world(
         normalize_weights: L1-normalise Table 1 (the paper requires ``||w||_1 <= 1``).
         weights: override Table 1 (10 numbers, unnormalised).
         dtype, device: where the tensors live.
+        lanes_per_task: lanes drawn per task (``S = num_tasks * lanes_per_task * rows * 2 + 1``);
+            the first ``num_tasks`` lanes are the ``lanes_per_task = 1`` world.
+        sparse: build the transitions in the sparse successor form (default), else dense
+            ``(S, A, S)`` (small worlds only: ``S^2 * 3`` numbers).
     """
     lanes = list(DEFAULT_LANES if lanes is None else lanes)
     if not lanes:
         raise ValueError("lanes: expected at least one lane")
-    layout = draw_layout(lanes, rows, np.random.default_rng(seed))
+    if isinstance(lanes_per_task, bool) or int(lanes_per_task) != lanes_per_task or lanes_per_task < 1:
+        raise ValueError(f"lanes_per_task: expected an integer >= 1, got {lanes_per_task!r}")
+    lanes_per_task = int(lanes_per_task)
+    rng = np.random.default_rng(seed)
+    layout = draw_layout(lanes, rows, rng)
+    if lanes_per_task > 1:  # lane l = copy * num_tasks + task
+        more = draw_copies(lanes, rows, lanes_per_task - 1, rng)
+        layout = np.concatenate([layout, more.reshape(-1, rows, 2)], axis=0)
+    L = layout.shape[0]
     S = layout.size + 1
-    start_states = torch.arange(len(lanes), device=device) * 2 * rows
+    start_states = torch.arange(L, device=device) * 2 * rows
     initial = torch.zeros(S, dtype=dtype, device=device)
-    initial[start_states] = 1.0 / len(lanes)
+    initial[start_states] = 1.0 / L
     terminal = torch.zeros(S, dtype=torch.bool, device=device)
     terminal[-1] = True
-    mdp = TabularMDP(
-        torch.as_tensor(car_transitions(len(lanes), rows, slip)), torch.as_tensor(car_features(layout)), gamma,
-        initial, terminal, dtype=dtype, device=device,
-    )
+    features = torch.as_tensor(car_features(layout))
+    if sparse:
+        nxt, prob = car_successors(L, rows, slip)
+        mdp = TabularMDP(None, features, gamma, initial, terminal, next_states=torch.as_tensor(nxt),
+                         next_probs=torch.as_tensor(prob), dtype=dtype, device=device)
+    else:
+        mdp = TabularMDP(torch.as_tensor(car_transitions(L, rows, slip)), features, gamma, initial, terminal,
+                         dtype=dtype, device=device)
     raw = torch.tensor(TABLE1_WEIGHTS if weights is None else list(weights), dtype=dtype, device=device)
     if raw.shape != (len(FEATURE_NAMES),):
         raise ValueError(f"weights: expected {len(FEATURE_NAMES)} numbers ({', '.join(FEATURE_NAMES)}), got {tuple(raw.shape)}")
