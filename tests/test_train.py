@@ -19,6 +19,7 @@ from torch_aitl.experiment import build_experiment
 from torch_aitl.runner import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # small tensors: one thread, robust to shared cores
 TINY = ["steps=4", "runs=2", "logging.progress=false", "learner.init.method=gradient", "learner.init.iters=10"]
 REQUIRED = ["teacher", "run", "step", "task", "lambda_dist", "mu_dist_T4", "mu_dist_T7", "mu_gap_grass", "mu_gap_HOV", "value_gap"]
 
@@ -30,7 +31,7 @@ def _compose(overrides):
 
 def _train(tmp_path, *overrides, check=True, **kw):
     cmd = [sys.executable, str(ROOT / "train.py"), f"hydra.run.dir={tmp_path}", *overrides]
-    return subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, check=check, timeout=600, **kw)
+    return subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, check=check, timeout=600, env=ENV, **kw)
 
 
 @pytest.mark.parametrize("teacher", ["assistive", "agnostic", "synthetic", "blackbox"])
@@ -57,7 +58,9 @@ def test_paper_experiment_config_composes():
     "override, key",
     [("steps=0", "steps"), ("runs=0", "runs"), ("learner.eta=-1", "learner.eta"), ("init_tasks=[0,8]", "init_tasks"),
      ("env.gamma=1.5", "env.gamma"), ("teacher.demos_per_start=0;teacher.include_expected=false", "teacher.demos_per_start"),
-     ("steps=abc", "steps"), ("learner.schedule=cosine", "learner.schedule"), ("expert.kind=mystic", "expert.kind")],
+     ("steps=abc", "steps"), ("learner.schedule=cosine", "learner.schedule"), ("expert.kind=mystic", "expert.kind"),
+     ("learner.eta=fast", "learner.eta"), ("logging.flush_every=often", "logging.flush_every"),
+     ("logging.tensorboard=maybe", "logging.tensorboard"), ("runs=2.5", "runs"), ("env.slip=2", "env.slip")],
 )
 def test_bad_configs_are_rejected_naming_the_key(override, key):
     cfg = _compose(override.split(";"))
@@ -116,7 +119,7 @@ def test_killed_run_resumes_to_identical_metrics(tmp_path):
     _train(full_dir, *common)
 
     proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), f"hydra.run.dir={cut_dir}", *common],
-                            cwd=cut_dir, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=cut_dir, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
     ckpt = cut_dir / "checkpoint.pt"
     deadline = time.time() + 240
     while time.time() < deadline:
@@ -141,7 +144,8 @@ def test_killed_run_resumes_to_identical_metrics(tmp_path):
 
 
 def test_checkpoints_load_without_pickle_and_refuse_code(tmp_path):
-    good = {"format": 1, "step": 3, "learner": {"lam": torch.zeros(2, 10)}, "teacher": {}, "run_ids": [0, 1], "config": "steps: 3"}
+    good = {"format": 1, "step": 3, "learner": {"lam": torch.zeros(2, 10)}, "teacher": {}, "run_ids": [0, 1],
+            "config": "steps: 3", "rng": {"streams": [torch.Generator().get_state()], "torch": torch.get_rng_state()}}
     torch.save(good, tmp_path / "ok.pt")
     assert load_checkpoint(str(tmp_path / "ok.pt"))["step"] == 3
 

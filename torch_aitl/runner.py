@@ -30,10 +30,14 @@ class Interrupted(Exception):
 
 def save_checkpoint(path: str, exp: Experiment, cfg_yaml: str) -> None:
     """Atomically write the run's state (tensors, ints and strings only: loads with ``weights_only=True``)."""
+    streams = exp.teacher.ctx.streams
     state = {
         "step": exp.t,
         "learner": exp.learner.state_dict(),
         "teacher": exp.teacher.state_dict(),
+        # Teachers pre-draw their randomness, but the generators' states travel too, so anything
+        # drawn after set-up continues the same streams.
+        "rng": {"streams": streams.state_dict(), "torch": torch.get_rng_state()},
         "run_ids": list(exp.run_ids),
         "config": cfg_yaml,
         "format": 1,
@@ -59,7 +63,7 @@ def load_checkpoint(path: str) -> dict:
 def _hparams(cfg: DictConfig) -> dict[str, Any]:
     flat = {}
     for key in ("steps", "runs", "seed", "env.gamma", "learner.eta", "learner.schedule", "learner.radius",
-                "teacher.name", "expert.kind", "expert.scale"):
+                "teacher.name", "expert.kind", "expert.scale", "env.name", "reward.name"):
         v = OmegaConf.select(cfg, key)
         flat[key] = v if isinstance(v, (int, float, str, bool)) else str(v)
     flat["init_tasks"] = str(list(cfg.get("init_tasks", [])))
@@ -77,6 +81,8 @@ def run(cfg: DictConfig, out_dir: str) -> dict[str, Any]:
         exp = build_experiment(cfg, run_ids=state["run_ids"])
         exp.learner.load_state_dict(state["learner"])
         exp.teacher.load_state_dict(state["teacher"])
+        exp.teacher.ctx.streams.load_state_dict(state["rng"]["streams"])
+        torch.set_rng_state(state["rng"]["torch"])
         exp.t = start_step = int(state["step"])
     else:
         exp = build_experiment(cfg)
