@@ -3,6 +3,7 @@ defaults:
   - env: car
   - learner: mce_irl
   - teacher: assistive
+  - reward: linear     # reward=mlp: a reward network (docs/neural.md)
   - _self_
   - experiment: null   # experiment=paper: the paper's figures (a -m sweep)
 

@@ -66,40 +66,54 @@ def _needs_grad(*tensors: Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
+def _state_major(policy: Tensor, order: Tensor, batch: torch.Size) -> Tensor:
+    """``policy (..., S, A)`` as ``(A, S, B)`` weights in depth order (``B = prod(batch)``)."""
+    S, A = policy.shape[-2:]
+    return policy.expand(*batch, S, A).reshape(-1, S, A).permute(2, 1, 0).index_select(1, order)
+
+
 def _forward_layered(mdp: TabularMDP, policy: Tensor, rhs: Tensor) -> Tensor:
     """``X = rhs + gamma P_pi X`` by one update per state, deepest last (see :class:`~torch_aitl.mdp.Layers`).
 
-    Terminal states come first in depth order and are never updated, so their policy rows need
-    no masking here.
+    Internally state-major with the batch innermost, ``X (S, B, k)`` in depth order, so every
+    gather moves whole rows and every layer is a contiguous block. Terminal states come first in
+    depth order and are never updated, so their policy rows need no masking here.
     """
     L = mdp._layers()
     A, K = L.shape
+    S, k = rhs.shape[-2:]
     batch = torch.broadcast_shapes(policy.shape[:-2], rhs.shape[:-2])
-    X = rhs.index_select(-2, L.order).expand(*batch, *rhs.shape[-2:]).contiguous()  # (..., S, k), depth order
-    w = policy.transpose(-1, -2).index_select(-1, L.order)  # (..., A, S)
-    for k in range(1, L.depth + 1):
-        lo, hi = L.bounds[k], L.bounds[k + 1]
-        wk = w[..., lo:hi]
-        if L.probs[k] is not None:
-            wk = (wk.unsqueeze(-2) * L.probs[k]).flatten(-3, -2)  # (..., A*K, n)
-        nxt = X.index_select(-2, L.succ[k]).unflatten(-2, (A * K, hi - lo))  # (..., A*K, n, k)
-        X[..., lo:hi, :].add_((nxt * wk.unsqueeze(-1)).sum(-3), alpha=mdp.gamma)
-    return X.index_select(-2, L.inverse)
+    B = math.prod(batch)
+    if rhs.dim() == 2:  # shared by the whole batch (the features): sort once, then copy
+        X = rhs.index_select(0, L.order).unsqueeze(1).expand(S, B, k).contiguous()
+    else:
+        X = rhs.expand(*batch, S, k).reshape(B, S, k).transpose(0, 1).index_select(0, L.order)
+    w = _state_major(policy, L.order, batch)  # (A, S, B)
+    for d in range(1, L.depth + 1):
+        lo, hi = L.bounds[d], L.bounds[d + 1]
+        wk = w[:, lo:hi]  # (A, n, B)
+        if L.probs[d] is not None:
+            wk = (wk.unsqueeze(1) * L.probs[d].unsqueeze(-1)).flatten(0, 1)  # (A*K, n, B)
+        nxt = X.index_select(0, L.succ[d]).unflatten(0, (A * K, hi - lo))  # (A*K, n, B, k)
+        X[lo:hi].add_((nxt * wk.unsqueeze(-1)).sum(0), alpha=mdp.gamma)
+    return X.index_select(0, L.inverse).transpose(0, 1).reshape(*batch, S, k)
 
 
 def _transposed_layered(mdp: TabularMDP, policy: Tensor, rhs: Tensor) -> Tensor:
     """``Y = rhs + gamma P_pi^T Y`` by pushing each state's final mass once, deepest first."""
     L = mdp._layers()
+    S = rhs.shape[-1]
     batch = torch.broadcast_shapes(policy.shape[:-2], rhs.shape[:-1])
-    Y = rhs.index_select(-1, L.order).expand(*batch, rhs.shape[-1]).contiguous()  # (..., S), depth order
-    w = policy.transpose(-1, -2).index_select(-1, L.order)  # (..., A, S)
-    for k in range(L.depth, 0, -1):
-        lo, hi = L.bounds[k], L.bounds[k + 1]
-        mass = Y[..., None, lo:hi] * w[..., lo:hi]  # (..., A, n)
-        if L.probs[k] is not None:
-            mass = mass.unsqueeze(-2) * L.probs[k]  # (..., A, K, n)
-        Y.index_add_(-1, L.succ[k], mass.reshape(*batch, -1), alpha=mdp.gamma)
-    return Y.index_select(-1, L.inverse)
+    B = math.prod(batch)
+    Y = rhs.expand(*batch, S).reshape(B, S).T.index_select(0, L.order)  # (S, B), depth order
+    w = _state_major(policy, L.order, batch)  # (A, S, B)
+    for d in range(L.depth, 0, -1):
+        lo, hi = L.bounds[d], L.bounds[d + 1]
+        mass = Y[lo:hi] * w[:, lo:hi]  # (A, n, B)
+        if L.probs[d] is not None:
+            mass = mass.unsqueeze(1) * L.probs[d].unsqueeze(-1)  # (A, K, n, B)
+        Y.index_add_(0, L.succ[d], mass.reshape(-1, B), alpha=mdp.gamma)
+    return Y.index_select(0, L.inverse).T.reshape(*batch, S)
 
 
 def _max_iter(gamma: float, tol: float) -> int:

@@ -14,9 +14,13 @@ import torch
 
 from .demonstrations import discounted_feature_counts, sample_trajectories
 from .envs.car_world import CarWorld, make_car_world
+from .envs.variants import make_nonlinear_car_world
 from .learners import SequentialMCEIRL, batch_mce_irl, batch_mce_irl_lbfgs, project_ball
+from .neural import build_neural_learner, demo_occupancies, expert_policy_for, linear_target_for_expert, make_neural_teacher
 from .targets import TeachingTarget, make_target
 from .teachers import RunStreams, Teacher, TeachingContext, make_teacher
+
+WORLDS = ("car", "car_nonlinear")
 
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -83,6 +87,11 @@ class Experiment:
         """Current metrics, each ``(R,)``."""
         mdp, tgt, st = self.world.mdp, self.target, self.learner.stats
         out = {"lambda_dist": (self.learner.params - tgt.lam_star).norm(dim=-1)}
+        if getattr(tgt, "reward_star", None) is not None:  # a reward module: theta* is not identifiable
+            diff = self.learner.reward() - tgt.reward_star
+            out["reward_dist"] = diff.norm(dim=-1)
+            if tgt.reward_projector is not None:  # without the directions that change no policy
+                out["reward_dist_id"] = (diff @ tgt.reward_projector).norm(dim=-1)
         starts = self.world.start_states
         for k in self.probes.mu_tasks:
             s = starts[k]
@@ -98,7 +107,10 @@ class Experiment:
         self.t += 1
         choice = self.teacher.choose(self.learner, self.t)
         eta = self.learner.eta_t()
-        self.learner.step(choice.starts, choice.mu_xi)
+        if choice.rho_xi is None:
+            self.learner.step(choice.starts, choice.mu_xi)
+        else:
+            self.learner.step(choice.starts, choice.mu_xi, rho_xi=choice.rho_xi)
         self.last_choice = choice
         out = self.metrics()
         out["task"] = self.world.task_of(choice.starts)
@@ -114,7 +126,7 @@ class Experiment:
             for k, v in row.items():
                 if k == "task":
                     hist.tasks.append(v)
-                elif k in ("lambda_dist", "value_gap") or k.startswith(("mu_dist_", "mu_gap_")):
+                elif k in ("lambda_dist", "reward_dist", "reward_dist_id", "value_gap") or k.startswith(("mu_dist_", "mu_gap_")):
                     hist.metrics.setdefault(k, []).append(v)
                 else:
                     hist.extras.setdefault(k, []).append(v)
@@ -159,9 +171,16 @@ def _get(cfg: Mapping, key: str, default=None):
 def build_world(cfg: Mapping, dtype: torch.dtype, device: str) -> CarWorld:
     env = _get(cfg, "env", {}) or {}
     name = env.get("name", "car")
-    if name != "car":
-        raise ValueError(f"env.name: unknown world {name!r}; expected 'car'")
+    if name not in WORLDS:
+        raise ValueError(f"env.name: unknown world {name!r}; expected one of {list(WORLDS)}")
     lanes = env.get("lanes")
+    if name == "car_nonlinear":  # true reward not linear in phi (torch_aitl.envs.variants)
+        return make_nonlinear_car_world(
+            seed=int(env.get("layout_seed", 0)), lanes=lanes, rows=int(env.get("rows", 10)),
+            gamma=float(env.get("gamma", 0.99)), slip=float(env.get("slip", 0.0)),
+            normalize_weights=bool(env.get("normalize_weights", True)), weights=env.get("weights"),
+            interactions=env.get("interactions"), dtype=dtype, device=device,
+        )
     return make_car_world(
         seed=int(env.get("layout_seed", 0)), lanes=lanes, rows=int(env.get("rows", 10)),
         gamma=float(env.get("gamma", 0.99)), slip=float(env.get("slip", 0.0)),
@@ -236,26 +255,46 @@ def build_experiment(cfg: Mapping, run_ids: list[int] | None = None) -> Experime
     if radius <= 0:
         raise ValueError(f"learner.radius: expected > 0, got {radius}")
     ecfg = _get(cfg, "expert", {}) or {}
-    target = make_target(
-        mdp, world.true_weights, expert=str(ecfg.get("kind", "soft")), scale=float(ecfg.get("scale", 10.0)),
-        radius=radius, fit_lr=float(ecfg.get("fit_lr", 0.5)), fit_iters=int(ecfg.get("fit_iters", 3000)),
-    )
+    kind, scale = str(ecfg.get("kind", "soft")), float(ecfg.get("scale", 10.0))
+    rcfg = _get(cfg, "reward", {}) or {}
+    neural_reward = str(rcfg.get("name", "linear")) != "linear"  # a reward module (torch_aitl.neural)
     streams = RunStreams(seed, run_ids, device=device)
     icfg = lcfg.get("init", {}) or {}
-    lam1 = initial_parameters(
-        world, target, _get(cfg, "init_tasks", [0, 1, 2, 3]), runs=len(run_ids), lr=float(icfg.get("lr", 0.5)),
-        iters=int(icfg.get("iters", 300)), radius=radius, demos_per_task=int(icfg.get("demos_per_task", 0)),
-        streams=streams, method=str(icfg.get("method", "lbfgs")),
-    )
-    learner = SequentialMCEIRL(mdp, lam1, eta=eta, schedule=str(lcfg.get("schedule", "constant")), radius=radius,
-                               eval_reward=target.true_reward)
+    init_tasks = _get(cfg, "init_tasks", [0, 1, 2, 3])
+    schedule = str(lcfg.get("schedule", "constant"))
+    if neural_reward:
+        target, learner = build_neural_learner(
+            rcfg, mdp, expert_policy_for(mdp, world.reward(), kind, scale), world.reward(), world.start_states,
+            init_tasks, runs=len(run_ids), horizon=world.horizon, schedule=schedule,
+            demos_per_task=int(icfg.get("demos_per_task", 0)), streams=streams,
+        )
+    else:
+        if getattr(world, "true_reward", None) is None:  # the paper's world: the true reward is linear in phi
+            target = make_target(
+                mdp, world.true_weights, expert=kind, scale=scale,
+                radius=radius, fit_lr=float(ecfg.get("fit_lr", 0.5)), fit_iters=int(ecfg.get("fit_iters", 3000)),
+            )
+        else:  # misspecified: lambda* is the best linear fit to the expert
+            expert = expert_policy_for(mdp, world.true_reward, kind, scale)
+            target = linear_target_for_expert(mdp, expert, world.true_reward, radius=radius)
+        lam1 = initial_parameters(
+            world, target, init_tasks, runs=len(run_ids), lr=float(icfg.get("lr", 0.5)),
+            iters=int(icfg.get("iters", 300)), radius=radius, demos_per_task=int(icfg.get("demos_per_task", 0)),
+            streams=streams, method=str(icfg.get("method", "lbfgs")),
+        )
+        learner = SequentialMCEIRL(mdp, lam1, eta=eta, schedule=schedule, radius=radius,
+                                   eval_reward=target.true_reward)
     tcfg = dict(_get(cfg, "teacher", {}) or {})
     name = str(tcfg.pop("name", "assistive"))
     starts = torch.nonzero(mdp.initial > 0).squeeze(-1)
-    ctx = TeachingContext(mdp, target, starts, world.horizon, steps, streams)
-    teacher = make_teacher(name, ctx, **{k: v for k, v in tcfg.items()})
+    if neural_reward:  # the learner needs the demonstrations' state occupancies
+        ctx = TeachingContext(mdp, target, starts, world.horizon, steps, streams, occupancy=demo_occupancies)
+        teacher = make_neural_teacher(name, ctx, **tcfg)
+    else:
+        ctx = TeachingContext(mdp, target, starts, world.horizon, steps, streams)
+        teacher = make_teacher(name, ctx, **{k: v for k, v in tcfg.items()})
     mcfg = _get(cfg, "metrics", {}) or {}
     probes = Probes(tuple(mcfg.get("mu_tasks", (4, 7))), dict(mcfg.get("feature_gaps", {"grass": 4, "HOV": 7})))
     exp = Experiment(world, target, learner, teacher, steps, probes, run_ids)
-    exp.init_tasks = [int(k) for k in _get(cfg, "init_tasks", [0, 1, 2, 3])]
+    exp.init_tasks = [int(k) for k in init_tasks]
     return exp

@@ -129,19 +129,26 @@ def _exact_soft_values(mdp: TabularMDP, r_sa: Tensor, depth: int) -> Tensor:
         for _ in range(depth):
             _, V = soft_bellman_backup(mdp, r_sa, V)
         return V
-    A, K = layers.shape
-    # Action-major and in depth order: (..., A, S), or (..., 1, S) for a state reward.
-    r = (r_sa[..., :1] if r_sa.stride(-1) == 0 else r_sa).transpose(-1, -2).index_select(-1, layers.order)
-    V = torch.zeros(r.shape[:-2] + r.shape[-1:], dtype=r.dtype, device=r.device)
+    # State-major, batch innermost, states in depth order: every gather moves whole rows of B
+    # numbers and every layer is a contiguous block.
+    S, A = mdp.num_states, mdp.num_actions
+    K = layers.shape[1]
+    batch = r_sa.shape[:-2]
+    if r_sa.stride(-1) == 0:  # a state reward broadcast over actions: (S, B)
+        r = r_sa[..., 0].reshape(-1, S).T.index_select(0, layers.order)
+    else:  # (A, S, B)
+        r = r_sa.reshape(-1, S, A).permute(2, 1, 0).index_select(1, layers.order)
+    V = torch.zeros(S, r.shape[-1], dtype=r.dtype, device=r.device)
     for k in range(1, depth + 1):
         lo, hi = layers.bounds[k], layers.bounds[k + 1]
-        nxt = V.index_select(-1, layers.succ[k])
+        nxt = V.index_select(0, layers.succ[k])
         if layers.probs[k] is None:
-            nxt = nxt.unflatten(-1, (A, hi - lo))
+            nxt = nxt.unflatten(0, (A, hi - lo))  # (A, n, B)
         else:
-            nxt = (nxt.unflatten(-1, (A, K, hi - lo)) * layers.probs[k]).sum(-2)
-        V[..., lo:hi] = torch.logsumexp(torch.add(r[..., lo:hi], nxt, alpha=mdp.gamma), dim=-2)
-    return V.index_select(-1, layers.inverse)
+            nxt = (nxt.unflatten(0, (A, K, hi - lo)) * layers.probs[k].unsqueeze(-1)).sum(1)
+        rk = r[lo:hi] if r.dim() == 2 else r[:, lo:hi]
+        V[lo:hi] = torch.logsumexp(torch.add(rk, nxt, alpha=mdp.gamma), dim=0)
+    return V.index_select(0, layers.inverse).T.reshape(*batch, S)
 
 
 def _outputs(mdp: TabularMDP, r_sa: Tensor, V: Tensor) -> tuple[Tensor, Tensor]:

@@ -17,11 +17,13 @@ choices do not depend on which other runs share its batch.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
 
-from .demonstrations import discounted_feature_counts, inverse_cdf, sample_trajectories
+from .demonstrations import Demonstrations, discounted_feature_counts, inverse_cdf, sample_trajectories
+from .evaluation import occupancy_from
 from .learners import SequentialMCEIRL
 from .mdp import TabularMDP, Tensor
 from .targets import TeachingTarget
@@ -68,11 +70,14 @@ class Choice:
         starts: ``(R,)`` start state indices ``s_{t,0}``.
         mu_xi: ``(R, d)`` the demonstrations' feature counts ``mu^{xi_t}``.
         extras: per-run diagnostics ``(R,)`` (e.g. ``delta``, ``beta``, ``objective``).
+        rho_xi: ``(R, S)`` the demonstrations' discounted state occupancies, for learners whose
+            reward is not linear in the features (``None`` unless the context asks for them).
     """
 
     starts: Tensor
     mu_xi: Tensor
     extras: dict = field(default_factory=dict)
+    rho_xi: Tensor | None = None
 
 
 def score_pool(mu_pi: Tensor, mu_pool: Tensor, lam_gap: Tensor, eta: float) -> Tensor:
@@ -108,7 +113,12 @@ def synthetic_fit(grad: Tensor, lam_gap: Tensor, eta: float) -> tuple[Tensor, Te
 
 @dataclass
 class TeachingContext:
-    """What every teacher is built from."""
+    """What every teacher is built from.
+
+    ``occupancy``: ``(mdp, demos) -> (N, S)`` state occupancies of demonstrations
+    (:func:`torch_aitl.neural.demo_occupancies`); set for neural learners, which need
+    ``Choice.rho_xi``; ``None`` (the linear learner) gives feature counts only.
+    """
 
     mdp: TabularMDP
     target: TeachingTarget
@@ -116,6 +126,7 @@ class TeachingContext:
     horizon: int
     steps: int
     streams: RunStreams
+    occupancy: Callable[[TabularMDP, Demonstrations], Tensor] | None = None
 
 
 class Teacher:
@@ -134,10 +145,12 @@ class Teacher:
     def choose(self, learner: SequentialMCEIRL, t: int) -> Choice:
         raise NotImplementedError
 
-    def _expert_demos(self, starts: Tensor, u: Tensor) -> Tensor:
-        """``(N, d)`` feature counts of fresh expert trajectories from ``starts (N,)`` with uniforms ``u (N, H, 2)``."""
+    def _expert_demos(self, starts: Tensor, u: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Fresh expert trajectories from ``starts (N,)`` with uniforms ``u (N, H, 2)``: their feature
+        counts ``(N, d)`` and, when the context asks for them, occupancies ``(N, S)`` (else ``None``)."""
         demos = sample_trajectories(self.ctx.mdp, self.ctx.target.expert_policy, starts, horizon=self.ctx.horizon, uniforms=u)
-        return discounted_feature_counts(self.ctx.mdp, demos)
+        rho = None if self.ctx.occupancy is None else self.ctx.occupancy(self.ctx.mdp, demos)
+        return discounted_feature_counts(self.ctx.mdp, demos), rho
 
     def state_dict(self) -> dict:
         return {}
@@ -155,12 +168,24 @@ class AgnosticTeacher(Teacher):
         super().__init__(ctx)
         H = ctx.horizon
         self._u = ctx.streams.uniform(ctx.steps, 1 + 2 * H)  # (R, T, 1 + 2H)
+        self._drawn = None
+        if ctx.occupancy is None:
+            # The demonstrations do not depend on the learner: draw all T x R of them in one batch
+            # (the same numbers, row for row, as drawing them step by step).
+            R, T = self.runs, ctx.steps
+            u = self._u.transpose(0, 1).reshape(T * R, -1)  # row t * R + r
+            starts = inverse_cdf(ctx.mdp.initial.expand(T * R, -1), u[:, 0])
+            mu, _ = self._expert_demos(starts, u[:, 1:].reshape(T * R, -1, 2))
+            self._drawn = starts.reshape(T, R), mu.reshape(T, R, -1)
 
     def choose(self, learner, t):
+        if self._drawn is not None:
+            return Choice(self._drawn[0][t - 1], self._drawn[1][t - 1])
         u = self._u[:, t - 1]
         p0 = self.ctx.mdp.initial.expand(self.runs, -1)
         starts = inverse_cdf(p0, u[:, 0])
-        return Choice(starts, self._expert_demos(starts, u[:, 1:].reshape(self.runs, -1, 2)))
+        mu, rho = self._expert_demos(starts, u[:, 1:].reshape(self.runs, -1, 2))
+        return Choice(starts, mu, rho_xi=rho)
 
 
 class BlackboxTeacher(Teacher):
@@ -179,8 +204,8 @@ class BlackboxTeacher(Teacher):
             raise ValueError("blackbox teacher: the learner must report values under the true reward (eval_reward)")
         gap = self.ctx.target.expert_value[K] - learner.stats.value[:, K]  # (R, K)
         starts = K[gap.argmax(-1)]
-        mu = self._expert_demos(starts, self._u[:, t - 1].reshape(self.runs, -1, 2))
-        return Choice(starts, mu, {"value_shortfall": gap.amax(-1)})
+        mu, rho = self._expert_demos(starts, self._u[:, t - 1].reshape(self.runs, -1, 2))
+        return Choice(starts, mu, {"value_shortfall": gap.amax(-1)}, rho_xi=rho)
 
 
 class SyntheticTeacher(Teacher):
@@ -193,6 +218,9 @@ class SyntheticTeacher(Teacher):
         super().__init__(ctx)
         if beta is not None and beta < 0:
             raise ValueError(f"teacher.beta: expected >= 0 (or null for 1/eta), got {beta}")
+        if ctx.occupancy is not None:
+            raise ValueError("synthetic teacher: mu^syn is not a demonstration and has no state occupancy; "
+                             "it teaches linear rewards only")
         self.beta = beta
         self._u = ctx.streams.uniform(ctx.steps)
 
@@ -214,6 +242,9 @@ class AssistiveTeacher(Teacher):
     Args:
         demos_per_start: ``N`` sampled expert demonstrations per start state (per run).
         include_expected: also offer the exact ``mu^{pi^E, s}`` of every start state.
+
+    When the context asks for occupancies, ``rho_pool (R, K, M, S)`` holds each candidate's
+    ``rho^xi`` (the exact ``rho^{pi^E, s}`` for the expected entry), else it is ``None``.
     """
 
     name = "assistive"
@@ -227,15 +258,23 @@ class AssistiveTeacher(Teacher):
             )
         K = ctx.start_states
         R, H, d = self.runs, ctx.horizon, ctx.mdp.num_features
-        parts = []
+        S = ctx.mdp.num_states
+        parts, rho_parts = [], []
         if demos_per_start > 0:
             starts = K.repeat_interleave(demos_per_start)  # (K*N,)
             u = ctx.streams.uniform(starts.numel(), H, 2)  # (R, K*N, H, 2)
-            mu = self._expert_demos(starts.repeat(R), u.reshape(-1, H, 2))
+            mu, rho = self._expert_demos(starts.repeat(R), u.reshape(-1, H, 2))
             parts.append(mu.reshape(R, len(K), demos_per_start, d))
+            if rho is not None:
+                rho_parts.append(rho.reshape(R, len(K), demos_per_start, S))
         if include_expected:
             parts.append(ctx.target.mu_expert[K].expand(R, -1, -1).unsqueeze(2))
+            if ctx.occupancy is not None:
+                onehot = torch.nn.functional.one_hot(K, S).to(ctx.mdp.dtype)
+                rho_e = occupancy_from(ctx.mdp, ctx.target.expert_policy, onehot)  # (K, S)
+                rho_parts.append(rho_e.expand(R, -1, -1).unsqueeze(2))
         self.mu_pool = torch.cat(parts, dim=2)  # (R, K, M, d)
+        self.rho_pool = torch.cat(rho_parts, dim=2) if rho_parts else None  # (R, K, M, S)
 
     @property
     def pool_size(self) -> int:
@@ -253,7 +292,8 @@ class AssistiveTeacher(Teacher):
         rows = torch.arange(self.runs, device=gap.device)
         mu_xi = self.mu_pool[rows, k, m]
         beta, delta = synthetic_fit(mu_pi[rows, k] - mu_xi, gap, eta)
-        return Choice(K[k], mu_xi, {"objective": obj[rows, best], "beta": beta, "delta": delta})
+        rho_xi = None if self.rho_pool is None else self.rho_pool[rows, k, m]
+        return Choice(K[k], mu_xi, {"objective": obj[rows, best], "beta": beta, "delta": delta}, rho_xi=rho_xi)
 
 
 def make_teacher(name: str, ctx: TeachingContext, **options) -> Teacher:
