@@ -65,7 +65,7 @@ def curriculum_figure(task_tables: Mapping[str, np.ndarray], num_tasks: int = 8)
         task_tables: ``{label: (T + 1, R) tasks}`` (row 0, the initial row with -1, is skipped).
     """
     n = len(task_tables)
-    fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, n, figsize=(4.5 * n + 1, 3.6), squeeze=False, layout="constrained")
     for ax, (label, tasks) in zip(axes[0], task_tables.items()):
         tasks = np.asarray(tasks)[1:].astype(int)
         share = np.stack([(tasks == k).mean(1) for k in range(num_tasks)])  # (K, T)
@@ -73,5 +73,5 @@ def curriculum_figure(task_tables: Mapping[str, np.ndarray], num_tasks: int = 8)
                        extent=(0.5, tasks.shape[0] + 0.5, -0.5, num_tasks - 0.5), interpolation="nearest")
         ax.set(title=label, xlabel="t (demonstrations)", ylabel="task picked", yticks=range(num_tasks),
                yticklabels=[f"T{k}" for k in range(num_tasks)])
-    fig.colorbar(im, ax=axes[0].tolist(), label="share of runs")
+    fig.colorbar(im, ax=axes[0].tolist(), label="share of runs", shrink=0.9)
     return fig
