@@ -3,7 +3,7 @@ defaults:
   - env: car
   - learner: mce_irl
   - teacher: assistive
-  - reward: linear     # reward=mlp: a reward network (docs/neural.md)
+  - reward: linear     # reward=mlp: a reward network (README, Neural reward features)
   - _self_
   - experiment: null   # experiment=paper: the paper's figures (a -m sweep)
 

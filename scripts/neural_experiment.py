@@ -1,12 +1,13 @@
-"""The experiment of docs/neural.md: linear vs MLP reward learners, assistive vs agnostic teachers,
+"""The experiment of README, Neural reward features: linear vs MLP reward learners, assistive vs agnostic teachers,
 on the carpool car world whose true reward is not linear in the features (env=car_nonlinear).
 
     python scripts/neural_experiment.py                         # 10 runs x 300 steps -> docs/figures
     python scripts/neural_experiment.py --runs 4 --steps 100 --out /tmp/neural
+    python scripts/neural_experiment.py --seed 1 --out /tmp/neural ++reward.init_seed=1   # + Hydra overrides
 
 Each curve is the Hydra config ``experiment=neural`` with ``reward=...`` and ``teacher=...``
 overrides (the same as ``python train.py experiment=neural reward=mlp teacher=agnostic``), so a
-single curve can also be run, logged and resumed with ``train.py``. Writes ``summary.json``,
+single curve can also be run, logged and resumed with ``train.py``. Writes ``neural_summary.json``,
 ``neural_summary.md`` and the figures ``neural_value.png``, ``neural_teaching.png`` and
 ``neural_curriculum.png`` to ``--out``.
 """
@@ -54,6 +55,8 @@ def run_setting(overrides: list[str]) -> dict:
     hist = exp.run(lambda t, row: gap_probe.append(tgt.expert_value[s7] - exp.learner.stats.value[:, s7]))
     h = {k: v.numpy() for k, v in hist.stacked().items()}
     h[f"value_gap_T{PROBE_TASK}"] = torch.stack(gap_probe).numpy()
+    starts = exp.world.start_states
+    h["value_gap_per_task_end"] = (tgt.expert_value[starts] - exp.learner.stats.value[:, starts]).mean(0).tolist()
     # The best this reward class can do: the soft-optimal policy of its batch MCE-IRL fit (lambda* / theta*).
     v_star = policy_value(mdp, tgt.pi_star, tgt.true_reward)
     h["optimum_value_gap"] = float((tgt.expert_value - v_star) @ mdp.initial)
@@ -133,10 +136,12 @@ def summarise(results: dict) -> tuple[dict, str]:
             "runs": h["runs"], "steps": h["steps"], "seed": h["seed"], "num_params": h["num_params"],
             "seconds": round(h["seconds"], 1),
             "value_gap_start": float(vg[0].mean()), "value_gap_end": float(vg[-1].mean()),
+            f"value_gap_T{PROBE_TASK}_start": float(v7[0].mean()),
             "value_gap_end_se": float(vg[-1].std(ddof=1) / np.sqrt(vg.shape[1])) if vg.shape[1] > 1 else 0.0,
             f"value_gap_T{PROBE_TASK}_end": float(v7[-1].mean()),
             "optimum_value_gap": h["optimum_value_gap"], f"optimum_value_gap_T{PROBE_TASK}": h[f"optimum_value_gap_T{PROBE_TASK}"],
             "expert_value": h["expert_value"], f"expert_value_T{PROBE_TASK}": h[f"expert_value_T{PROBE_TASK}"],
+            "value_gap_per_task_end": [round(v, 5) for v in h["value_gap_per_task_end"]],
         }
         reach = "-"
         ident = "-"
@@ -165,16 +170,17 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "figures"))
+    parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every setting, e.g. reward.init_seed=1")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
-    common = [f"runs={args.runs}", f"steps={args.steps}", f"seed={args.seed}"]
+    common = [f"runs={args.runs}", f"steps={args.steps}", f"seed={args.seed}", *args.overrides]
     results = {}
     for label, overrides in SETTINGS:
         results[label] = run_setting(overrides + common)
         print(f"{label}: {results[label]['seconds']:.1f}s", flush=True)
     summary, table = summarise(results)
     figures(results, args.out)
-    with open(os.path.join(args.out, "summary.json" if "figures" not in args.out else "neural_summary.json"), "w") as f:
+    with open(os.path.join(args.out, "neural_summary.json"), "w") as f:
         json.dump({"command": " ".join(sys.argv), **summary}, f, indent=2)
     with open(os.path.join(args.out, "neural_summary.md"), "w") as f:
         f.write(table + "\n")

@@ -362,7 +362,8 @@ def test_hydra_composes_reward_mlp_teacher_assistive_and_a_short_run_logs_to_ten
     [(["reward=mlp", "teacher=synthetic"], "teacher.name"), (["reward=mlp", "reward.optimizer=lbfgs"], "reward.optimizer"),
      (["reward=mlp", "reward.eta=0"], "reward.eta"), (["reward=mlp", "~reward.model._target_"], "reward.model._target_"),
      (["env=car_nonlinear", "env.interactions=[{features: [HOV], weight: 1}]"], "env.interactions"),
-     (["env.name=moon"], "env.name"), (["reward=custom"], "reward.model._target_")],
+     (["env.name=moon"], "env.name"), (["reward=custom"], "reward.model._target_"),
+     (["reward=mlp", "expert.kind=optimal"], "expert.kind")],
 )
 def test_bad_neural_configs_are_rejected_with_the_key(overrides, match):
     from hydra import compose, initialize_config_dir

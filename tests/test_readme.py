@@ -47,3 +47,12 @@ def test_bring_your_own_mdp_section_runs(tmp_path, monkeypatch, capsys):
     assert "tensor([ 5,  7, 11, 12, 15])" in out and "tensor(0.1805)" in out
     assert out.count("True") >= 3 and "False" not in out.replace("[False, False, True]", "")
     assert ns["assistive"] < 0.25 * ns["agnostic"]
+
+
+def test_neural_section_runs_and_its_gradient_check_holds(capsys):
+    blocks = _section("Neural reward features")
+    assert blocks
+    ns = _run(blocks, "neural")
+    assert ns["learner"].t == 2  # the step ran
+    printed = re.search(r"tensor\(([-0-9.e+]+)", capsys.readouterr().out).group(1)
+    assert float(printed) < 1e-10  # autograd == -J^T (rho^pi - rho^xi)

@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from torch_aitl.envs import make_car_world
-from torch_aitl.rewards import FunctionalReward, LinearReward, MLPReward, make_reward_model
+from torch_aitl.rewards import FunctionalReward, LinearReward, make_reward_model
 
 MLP_SPEC = {"_target_": "torch_aitl.rewards.MLPReward", "hidden": [6, 5], "activation": "tanh"}
 

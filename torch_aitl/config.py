@@ -100,7 +100,7 @@ def validate(cfg: Mapping) -> None:
 
 
 def _validate_world_and_reward(cfg, teacher: str) -> None:
-    """``env.name`` (and a nonlinear world's interactions) and the ``reward`` group (docs/neural.md)."""
+    """``env.name`` (and a nonlinear world's interactions) and the ``reward`` group (README, Neural reward features)."""
     from .envs.car_world import FEATURE_NAMES
     from .experiment import WORLDS
     from .neural import FIT_OPTIMIZERS, NEURAL_TEACHERS, OPTIMIZERS
@@ -119,6 +119,8 @@ def _validate_world_and_reward(cfg, teacher: str) -> None:
     target = OmegaConf.select(cfg, "reward.model._target_")
     _need(isinstance(target, str) and bool(target), "reward.model._target_", target,
           "a dotted path to an nn.Module mapping features (S, d) to rewards (S,)")
+    kind = OmegaConf.select(cfg, "expert.kind")
+    _need(kind == "soft", "expert.kind", kind, f"'soft' with reward={reward} (a hard expert has no finite MCE-IRL optimum)")
     _need(teacher in NEURAL_TEACHERS, "teacher.name", teacher,
           f"one of {list(NEURAL_TEACHERS)} with reward={reward} (the synthetic teacher needs a linear reward)")
     opt = OmegaConf.select(cfg, "reward.optimizer")

@@ -66,7 +66,23 @@ def _needs_grad(*tensors: Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
-def _state_major(policy: Tensor, order: Tensor, batch: torch.Size) -> Tensor:
+def _broadcast(a: tuple, b: tuple) -> tuple:
+    """``torch.broadcast_shapes(a, b)`` for two shapes, without its overhead (hot path)."""
+    if a == b or not b:
+        return tuple(a)
+    if not a:
+        return tuple(b)
+    n = max(len(a), len(b))
+    a, b = (1,) * (n - len(a)) + tuple(a), (1,) * (n - len(b)) + tuple(b)
+    out = []
+    for x, y in zip(a, b):
+        if x != y and 1 not in (x, y):
+            raise RuntimeError(f"shapes {a} and {b} do not broadcast")
+        out.append(y if x == 1 else x)
+    return tuple(out)
+
+
+def _state_major(policy: Tensor, order: Tensor, batch: tuple) -> Tensor:
     """``policy (..., S, A)`` as ``(A, S, B)`` weights in depth order (``B = prod(batch)``)."""
     S, A = policy.shape[-2:]
     return policy.expand(*batch, S, A).reshape(-1, S, A).permute(2, 1, 0).index_select(1, order)
@@ -75,35 +91,36 @@ def _state_major(policy: Tensor, order: Tensor, batch: torch.Size) -> Tensor:
 def _forward_layered(mdp: TabularMDP, policy: Tensor, rhs: Tensor) -> Tensor:
     """``X = rhs + gamma P_pi X`` by one update per state, deepest last (see :class:`~torch_aitl.mdp.Layers`).
 
-    Internally state-major with the batch innermost, ``X (S, B, k)`` in depth order, so every
-    gather moves whole rows and every layer is a contiguous block. Terminal states come first in
-    depth order and are never updated, so their policy rows need no masking here.
+    Internally state-major with the batch innermost, ``X (S, k, B)`` in depth order, so every
+    gather moves whole rows, every layer is a contiguous block and the policy weights broadcast
+    over a middle dimension. Terminal states come first in depth order and are never updated, so
+    their policy rows need no masking here.
     """
     L = mdp._layers()
     A, K = L.shape
     S, k = rhs.shape[-2:]
-    batch = torch.broadcast_shapes(policy.shape[:-2], rhs.shape[:-2])
+    batch = _broadcast(policy.shape[:-2], rhs.shape[:-2])
     B = math.prod(batch)
     if rhs.dim() == 2:  # shared by the whole batch (the features): sort once, then copy
-        X = rhs.index_select(0, L.order).unsqueeze(1).expand(S, B, k).contiguous()
+        X = rhs.index_select(0, L.order).unsqueeze(-1).expand(S, k, B).contiguous()
     else:
-        X = rhs.expand(*batch, S, k).reshape(B, S, k).transpose(0, 1).index_select(0, L.order)
-    w = _state_major(policy, L.order, batch)  # (A, S, B)
+        X = rhs.expand(*batch, S, k).reshape(B, S, k).permute(1, 2, 0).index_select(0, L.order)
+    w = _state_major(policy, L.order, batch).unsqueeze(-2)  # (A, S, 1, B)
     for d in range(1, L.depth + 1):
         lo, hi = L.bounds[d], L.bounds[d + 1]
-        wk = w[:, lo:hi]  # (A, n, B)
+        wk = w[:, lo:hi]  # (A, n, 1, B)
         if L.probs[d] is not None:
-            wk = (wk.unsqueeze(1) * L.probs[d].unsqueeze(-1)).flatten(0, 1)  # (A*K, n, B)
-        nxt = X.index_select(0, L.succ[d]).unflatten(0, (A * K, hi - lo))  # (A*K, n, B, k)
-        X[lo:hi].add_((nxt * wk.unsqueeze(-1)).sum(0), alpha=mdp.gamma)
-    return X.index_select(0, L.inverse).transpose(0, 1).reshape(*batch, S, k)
+            wk = (wk.unsqueeze(1) * L.probs[d][..., None, None]).flatten(0, 1)  # (A*K, n, 1, B)
+        nxt = X.index_select(0, L.succ[d]).view(A * K, hi - lo, k, B)
+        X[lo:hi].add_((nxt * wk).sum(0), alpha=mdp.gamma)
+    return X.index_select(0, L.inverse).permute(2, 0, 1).reshape(*batch, S, k)
 
 
 def _transposed_layered(mdp: TabularMDP, policy: Tensor, rhs: Tensor) -> Tensor:
     """``Y = rhs + gamma P_pi^T Y`` by pushing each state's final mass once, deepest first."""
     L = mdp._layers()
     S = rhs.shape[-1]
-    batch = torch.broadcast_shapes(policy.shape[:-2], rhs.shape[:-1])
+    batch = _broadcast(policy.shape[:-2], rhs.shape[:-1])
     B = math.prod(batch)
     Y = rhs.expand(*batch, S).reshape(B, S).T.index_select(0, L.order)  # (S, B), depth order
     w = _state_major(policy, L.order, batch)  # (A, S, B)
@@ -172,7 +189,7 @@ def solve_forward(
         X = rhs
         for _ in range(depth):
             X = rhs + gamma * (mdp.expect_next(X.transpose(-1, -2)) * weight.unsqueeze(-3)).sum(-1).transpose(-1, -2)
-        return X.expand(*torch.broadcast_shapes(weight.shape[:-2], rhs.shape[:-2]), *rhs.shape[-2:])
+        return X.expand(*_broadcast(weight.shape[:-2], rhs.shape[:-2]), *rhs.shape[-2:])
     tol = default_tol(rhs.dtype) if tol is None else tol
     max_iter = _max_iter(gamma, tol) if max_iter is None else max_iter
     X = rhs
@@ -220,7 +237,7 @@ def solve_transposed(
         Y = rhs
         for _ in range(depth):
             Y = rhs + gamma * mdp.push_forward(weight * Y.unsqueeze(-1))
-        return Y.expand(*torch.broadcast_shapes(weight.shape[:-2], rhs.shape[:-1]), rhs.shape[-1])
+        return Y.expand(*_broadcast(weight.shape[:-2], rhs.shape[:-1]), rhs.shape[-1])
     tol = default_tol(rhs.dtype) if tol is None else tol
     max_iter = _max_iter(gamma, tol) if max_iter is None else max_iter
     Y = rhs

@@ -8,14 +8,21 @@ at once and returns a :class:`History` of per-(step, run) metrics. ``train.py`` 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 
 from .demonstrations import discounted_feature_counts, sample_trajectories
 from .envs.car_world import CarWorld, make_car_world
 from .envs.variants import make_nonlinear_car_world
-from .learners import SequentialMCEIRL, batch_mce_irl, batch_mce_irl_lbfgs, project_ball
+from .learners import (
+    SequentialMCEIRL,
+    batch_groups,
+    batch_mce_irl,
+    batch_mce_irl_lbfgs,
+    project_ball,
+    refresh_together,
+)
 from .neural import build_neural_learner, demo_occupancies, expert_policy_for, linear_target_for_expert, make_neural_teacher
 from .targets import TeachingTarget, make_target
 from .teachers import RunStreams, Teacher, TeachingContext, make_teacher
@@ -104,22 +111,43 @@ class Experiment:
 
     def step(self) -> dict[str, Tensor]:
         """Give one demonstration to every run and update; returns this step's metrics and choices."""
+        choice, eta, _ = self._teach()
+        return self._report(choice, eta)
+
+    def _teach(self, refresh: bool = True) -> tuple[Any, float, bool]:
+        """Choose and apply this step's demonstrations. With ``refresh=False`` a
+        :class:`SequentialMCEIRL` learner only updates its parameters and the last value returned
+        is ``True``: its stats are left for :func:`run_batched` to refresh."""
         self.t += 1
         choice = self.teacher.choose(self.learner, self.t)
         eta = self.learner.eta_t()
-        if choice.rho_xi is None:
+        pending = not refresh and choice.rho_xi is None and type(self.learner) is SequentialMCEIRL
+        if pending:
+            self.learner.update(choice.starts, choice.mu_xi)
+        elif choice.rho_xi is None:
             self.learner.step(choice.starts, choice.mu_xi)
         else:
             self.learner.step(choice.starts, choice.mu_xi, rho_xi=choice.rho_xi)
         self.last_choice = choice
+        return choice, eta, pending
+
+    def _report(self, choice: Any, eta: float) -> dict[str, Tensor]:
         out = self.metrics()
         out["task"] = self.world.task_of(choice.starts)
-        out["eta"] = torch.full((self.runs,), eta, dtype=self.world.mdp.dtype)
+        out["eta"] = torch.full((self.runs,), eta, dtype=self.world.mdp.dtype, device=self.world.mdp.device)
         out.update(choice.extras)
         return out
 
     def run(self, callback: Callable[[int, dict[str, Tensor]], None] | None = None) -> History:
         """Run the remaining steps. ``callback(t, row)`` sees step 0 (initial) and every step."""
+        hist, record = self._recorder(callback)
+        while self.t < self.steps:
+            row = self.step()
+            record(self.t, row)
+        return hist
+
+    def _recorder(self, callback) -> tuple[History, Callable[[int, dict[str, Tensor]], None]]:
+        """A fresh :class:`History` and the function that records a row into it (step 0 recorded)."""
         hist = History({}, [], {})
 
         def record(t, row):
@@ -135,12 +163,9 @@ class Experiment:
 
         if self.t == 0:
             row = self.metrics()
-            row["task"] = torch.full((self.runs,), -1, dtype=torch.long)
+            row["task"] = torch.full((self.runs,), -1, dtype=torch.long, device=self.world.mdp.device)
             record(0, row)
-        while self.t < self.steps:
-            row = self.step()
-            record(self.t, row)
-        return hist
+        return hist, record
 
     def summary(self) -> dict[str, Any]:
         """The output policy's quality: Algorithm 3 (``lambda_avg``) for agnostic, else ``pi_{T+1}``."""
@@ -156,7 +181,41 @@ class Experiment:
             "output_value_gap_mean": float((tgt.expert_value @ mdp.initial - value).mean()),
             "output_lambda_dist_mean": float((lam - tgt.lam_star).norm(dim=-1).mean()),
             "final_lambda_dist_mean": float((self.learner.params - tgt.lam_star).norm(dim=-1).mean()),
+            **({"final_reward_dist_id_mean": float(self.metrics()["reward_dist_id"].mean())}
+               if getattr(tgt, "reward_projector", None) is not None else {}),
         }
+
+
+def run_batched(experiments: Sequence[Experiment], callbacks: Sequence[Callable | None] | None = None) -> list[History]:
+    """Run several experiments in lockstep as one batched program; returns each one's :class:`History`.
+
+    Every step, each experiment's teacher chooses and its learner updates its parameters; then
+    the learners that share an MDP and evaluation reward (see
+    :func:`~torch_aitl.learners.batch_groups`) recompute their policies and feature expectations
+    in one soft VI + one solve over all their runs (:func:`~torch_aitl.learners.refresh_together`).
+    The paper experiment, 30 runs x {assistive, agnostic}, is then one ``(60, S)`` batch per step.
+    Metrics equal those of running each experiment alone, up to float rounding.
+
+    Args:
+        experiments: built by :func:`build_experiment` (their ``steps`` may differ).
+        callbacks: optional ``callback(t, row)`` per experiment, as for :meth:`Experiment.run`.
+    """
+    callbacks = list(callbacks) if callbacks is not None else [None] * len(experiments)
+    if len(callbacks) != len(experiments):
+        raise ValueError(f"callbacks: expected one per experiment ({len(experiments)}), got {len(callbacks)}")
+    recorders = [e._recorder(cb) for e, cb in zip(experiments, callbacks)]
+    learners = [e.learner for e in experiments]
+    groups = batch_groups(learners)
+    while True:
+        active = [i for i, e in enumerate(experiments) if e.t < e.steps]
+        if not active:
+            break
+        taught = {i: experiments[i]._teach(refresh=False) for i in active}
+        pending = [[i for i in g if i in taught and taught[i][2]] for g in groups]
+        refresh_together(learners, [g for g in pending if g])
+        for i in active:
+            recorders[i][1](experiments[i].t, experiments[i]._report(*taught[i][:2]))
+    return [h for h, _ in recorders]
 
 
 def _get(cfg: Mapping, key: str, default=None):
@@ -185,7 +244,7 @@ def build_world(cfg: Mapping, dtype: torch.dtype, device: str) -> CarWorld:
         seed=int(env.get("layout_seed", 0)), lanes=lanes, rows=int(env.get("rows", 10)),
         gamma=float(env.get("gamma", 0.99)), slip=float(env.get("slip", 0.0)),
         normalize_weights=bool(env.get("normalize_weights", True)), weights=env.get("weights"),
-        dtype=dtype, device=device,
+        dtype=dtype, device=device, lanes_per_task=env.get("lanes_per_task", 1), sparse=bool(env.get("sparse", True)),
     )
 
 
@@ -263,6 +322,9 @@ def build_experiment(cfg: Mapping, run_ids: list[int] | None = None) -> Experime
     init_tasks = _get(cfg, "init_tasks", [0, 1, 2, 3])
     schedule = str(lcfg.get("schedule", "constant"))
     if neural_reward:
+        if kind != "soft":  # the likelihood of a deterministic expert grows without bound with the reward's scale
+            raise ValueError(f"expert.kind={kind!r}: a reward network needs expert.kind=soft (a hard expert has no "
+                             "finite MCE-IRL optimum; the linear learner bounds it by Omega)")
         target, learner = build_neural_learner(
             rcfg, mdp, expert_policy_for(mdp, world.reward(), kind, scale), world.reward(), world.start_states,
             init_tasks, runs=len(run_ids), horizon=world.horizon, schedule=schedule,
@@ -276,7 +338,9 @@ def build_experiment(cfg: Mapping, run_ids: list[int] | None = None) -> Experime
             )
         else:  # misspecified: lambda* is the best linear fit to the expert
             expert = expert_policy_for(mdp, world.true_reward, kind, scale)
-            target = linear_target_for_expert(mdp, expert, world.true_reward, radius=radius)
+            fit = {} if kind == "soft" else {"fit_lr": float(ecfg.get("fit_lr", 0.5)),
+                                             "fit_iters": int(ecfg.get("fit_iters", 3000))}
+            target = linear_target_for_expert(mdp, expert, world.true_reward, radius=radius, **fit)
         lam1 = initial_parameters(
             world, target, init_tasks, runs=len(run_ids), lr=float(icfg.get("lr", 0.5)),
             iters=int(icfg.get("iters", 300)), radius=radius, demos_per_task=int(icfg.get("demos_per_task", 0)),

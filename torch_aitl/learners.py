@@ -153,9 +153,18 @@ class SequentialMCEIRL:
 
     def step(self, starts: Tensor, mu_xi: Tensor) -> None:
         """One update of every run. Args: ``starts (R,)`` state indices, ``mu_xi (R, d)``."""
+        self.update(starts, mu_xi)
+        self.refresh()
+
+    def update(self, starts: Tensor, mu_xi: Tensor) -> None:
+        """:meth:`step`'s parameter update alone; :attr:`stats` stay stale until :meth:`refresh`
+        (or :func:`refresh_together`, which batches the refresh of several learners)."""
         self.lam = project_ball(self.lam - self.eta_t() * self.gradient(starts, mu_xi), self.radius)
         self.lam_sum = self.lam_sum + self.lam
         self.t += 1
+
+    def refresh(self) -> None:
+        """Recompute :attr:`stats` for the current parameters."""
         self.stats = policy_stats(self.mdp, self.reward(), self.eval_reward)
 
     def averaged_params(self) -> Tensor:
@@ -176,6 +185,59 @@ class SequentialMCEIRL:
         self.lam_sum = state["lam_sum"].to(self.mdp.dtype)
         self.t = int(state["t"])
         self.stats = policy_stats(self.mdp, self.reward(), self.eval_reward)
+
+
+def _same_mdp(a: TabularMDP, b: TabularMDP) -> bool:
+    if a is b:
+        return True
+    if a.gamma != b.gamma or a.is_sparse != b.is_sparse or a.features.shape != b.features.shape:
+        return False
+    arrays = ("features", "terminal") + (("next_states", "next_probs") if a.is_sparse else ("transitions",))
+    return all(getattr(a, k).shape == getattr(b, k).shape and torch.equal(getattr(a, k), getattr(b, k)) for k in arrays)
+
+
+def _same_reward(a: Tensor | None, b: Tensor | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and a.shape == b.shape and torch.equal(a, b))
+
+
+def batch_groups(learners) -> list[list[int]]:
+    """Indices of :class:`SequentialMCEIRL` learners that :func:`refresh_together` can batch.
+
+    One group per (MDP, evaluation reward), compared by value; any other learner is alone.
+    """
+    groups: list[list[int]] = []
+    for i, learner in enumerate(learners):
+        for g in groups:
+            first = learners[g[0]]
+            if (type(learner) is SequentialMCEIRL and type(first) is SequentialMCEIRL
+                    and _same_mdp(first.mdp, learner.mdp) and _same_reward(first.eval_reward, learner.eval_reward)):
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    return groups
+
+
+def refresh_together(learners, groups: list[list[int]] | None = None) -> None:
+    """:meth:`SequentialMCEIRL.refresh` for several learners, one :func:`policy_stats` per group.
+
+    The runs of a group (see :func:`batch_groups`) are concatenated into one ``(sum R, S)``
+    batch, so the soft VI and the feature-expectation solve pay their per-operation cost once,
+    not once per learner. The same numbers as refreshing each learner alone.
+    """
+    for g in batch_groups(learners) if groups is None else groups:
+        if len(g) == 1:
+            learners[g[0]].refresh()
+            continue
+        first = learners[g[0]]
+        rewards = torch.cat([learners[i].reward() for i in g])
+        stats = policy_stats(first.mdp, rewards, first.eval_reward)
+        lo = 0
+        for i in g:
+            hi = lo + learners[i].lam.shape[0]
+            learners[i].stats = PolicyStats(stats.policy[lo:hi], stats.mu[lo:hi],
+                                            None if stats.value is None else stats.value[lo:hi])
+            lo = hi
 
 
 def mce_log_likelihood(mdp: TabularMDP, lam: Tensor, mu_demo: Tensor, starts: Tensor, weights: Tensor) -> Tensor:

@@ -392,20 +392,25 @@ class TabularMDP:
             self._succ = succ
         return self._succ
 
-    def _expect_next_t(self, values: Tensor) -> Tensor:
-        """:meth:`expect_next` action-major: ``(..., A, S)`` (sparse form only)."""
+    def _successors_t(self) -> tuple[Tensor, Tensor | None]:
+        """Sparse form, action-major: successor indices ``(A, K, S)`` flattened and their
+        probabilities ``(A, K, S)`` (``None`` when deterministic, ``K = 1``)."""
         if "_succ_t" not in self.__dict__:
             succ = self._successors()
             if succ is not None:
                 self._succ_t, self._probs_t = succ.reshape(-1, self.num_actions).T.reshape(-1), None
             else:
-                self._succ_t = self.next_states.permute(1, 2, 0).reshape(-1)  # (A, K, S)
+                self._succ_t = self.next_states.permute(1, 2, 0).reshape(-1)
                 self._probs_t = self.next_probs.permute(1, 2, 0).contiguous()
-        S, A = self.num_states, self.num_actions
-        nxt = values.index_select(-1, self._succ_t)
-        if self._probs_t is None:
-            return nxt.unflatten(-1, (A, S))
-        return (nxt.unflatten(-1, self._probs_t.shape) * self._probs_t).sum(-2)
+        return self._succ_t, self._probs_t
+
+    def _expect_next_t(self, values: Tensor) -> Tensor:
+        """:meth:`expect_next` action-major: ``(..., A, S)`` (sparse form only)."""
+        succ, probs = self._successors_t()
+        nxt = values.index_select(-1, succ)
+        if probs is None:
+            return nxt.unflatten(-1, (self.num_actions, self.num_states))
+        return (nxt.unflatten(-1, probs.shape) * probs).sum(-2)
 
     def _layers(self) -> "Layers | None":
         """The sparse form re-indexed by depth, for the solvers' one-update-per-state sweeps."""

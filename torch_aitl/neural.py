@@ -16,12 +16,14 @@ replaced by ``rho`` and ``lambda`` by ``J^T``:
   ``||g_xi||^2 = (rho diff)^T (J J^T) (rho diff)`` (the ``(S, S)`` Gram matrix of ``J``).
 
 The target ``theta*`` is a batch MCE-IRL fit to the expert (:func:`make_neural_target`). It is
-not identifiable: every ``theta`` with the same reward up to policy-invariant changes (a constant
-shift when all trajectories have the same length, directions ``J`` maps to 0, symmetries of the
-network) explains the expert equally well, and the learner's gradient lies in the row space of
-``J``. So ``||theta_t - theta*||`` need not reach 0; the experiment also measures convergence in
-reward space, ``||R_{theta_t} - R_{theta*}||`` over states (``reward_dist``), and in behaviour
-(``value_gap``, ``mu_dist_T*``).
+not identifiable: every ``theta`` whose reward differs from ``R_{theta*}`` by a policy-invariant
+reward (:func:`shaping_free_projector`; a constant shift when all trajectories have the same
+length) explains the expert equally well, and so does every ``theta`` with the same reward
+(directions ``J`` maps to 0, symmetries of the network); the learner's step lies in the row space
+of ``J``. So ``||theta_t - theta*||`` (``lambda_dist``) need not reach 0, and the experiment also
+measures convergence in reward space: ``||R_{theta_t} - R_{theta*}||`` over states
+(``reward_dist``), the same with the policy-invariant directions removed (``reward_dist_id``,
+0 exactly when the learner's policy is ``pi*``), and in behaviour (``value_gap``, ``mu_dist_T*``).
 """
 
 from __future__ import annotations
@@ -33,7 +35,15 @@ import torch
 
 from .demonstrations import Demonstrations, sample_trajectories
 from .evaluation import DENSE_LIMIT, occupancy_from, solve_forward
-from .learners import SCHEDULES, PolicyStats, batch_mce_irl_lbfgs, learning_rate, policy_stats, project_ball
+from .learners import (
+    SCHEDULES,
+    PolicyStats,
+    batch_mce_irl,
+    batch_mce_irl_lbfgs,
+    learning_rate,
+    policy_stats,
+    project_ball,
+)
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration, value_iteration
 from .rewards import FunctionalReward, make_reward_model
@@ -87,8 +97,8 @@ def shaping_free_projector(mdp: TabularMDP, rel_tol: float = 1e-9) -> Tensor:
     with the same soft-optimal policy differ by such an ``F``. So ``||P (R_1 - R_2)||`` is 0
     exactly when ``R_1`` and ``R_2`` give the same policy: a distance in reward space that the
     non-identifiable directions do not inflate. In the car world (every action moves one row
-    forward) ``F`` is any function of (lane, row) and ``P`` keeps, per row, half the difference
-    between the two columns.
+    forward) ``F`` is any function of (lane, row) on rows 1..9 and anything on row 0 (no action
+    leads there), and ``P`` keeps, for rows 1..9, half the difference between the two columns.
 
     Dense linear algebra on ``(A S, S)``: small MDPs only.
     """
@@ -127,7 +137,7 @@ class NeuralMCEIRL:
         theta1: ``(R, P)`` initial parameters.
         eta: learning rate (or the schedule's scale); schedule: one of ``learners.SCHEDULES``.
         optimizer: ``"sgd"`` or ``"adam"``; betas, eps: Adam's constants.
-        radius: project ``theta`` onto the ball of this radius after SGD steps (``inf``: none).
+        radius: project ``theta`` onto the ball of this radius after each step (``inf``: none).
         eval_reward: ``(S,)`` reward under which to report the policy's value.
 
     The interface is :class:`~torch_aitl.learners.SequentialMCEIRL`'s (``params``, ``stats``,
@@ -155,10 +165,11 @@ class NeuralMCEIRL:
         self.m = torch.zeros_like(self.theta)
         self.v = torch.zeros_like(self.theta)
         self.t = 1
-        self._refresh()
+        self.refresh()
         self.reward_sum = torch.zeros_like(self.current_reward)
 
-    def _refresh(self) -> None:
+    def refresh(self) -> None:
+        """Recompute the current reward and its policy statistics from ``theta``."""
         self.current_reward = self.reward_fn(self.theta).detach()
         self.stats: PolicyStats = policy_stats(self.mdp, self.current_reward, self.eval_reward)
 
@@ -202,7 +213,7 @@ class NeuralMCEIRL:
             self.theta = project_ball(self.theta - eta * m_hat / (v_hat.sqrt() + self.eps), self.radius)
         self.theta_sum = self.theta_sum + self.theta
         self.t += 1
-        self._refresh()
+        self.refresh()
         self.reward_sum = self.reward_sum + self.current_reward
 
     def averaged_params(self) -> Tensor:
@@ -230,7 +241,7 @@ class NeuralMCEIRL:
         self.theta_sum, self.reward_sum = state["theta_sum"].to(dt), state["reward_sum"].to(dt)
         self.m, self.v = state["m"].to(dt), state["v"].to(dt)
         self.t = int(state["t"])
-        self._refresh()
+        self.refresh()
 
 
 def dual_objective(mdp: TabularMDP, reward: Tensor, rho_target: Tensor, start: Tensor) -> Tensor:
@@ -323,19 +334,26 @@ def _expert_parts(mdp: TabularMDP, expert_policy: Tensor, true_reward: Tensor) -
 
 
 def linear_target_for_expert(mdp: TabularMDP, expert_policy: Tensor, true_reward: Tensor, *,
-                             radius: float = float("inf"), max_iter: int = 500) -> TeachingTarget:
+                             radius: float = float("inf"), max_iter: int = 500, fit_lr: float | None = None,
+                             fit_iters: int = 3000) -> TeachingTarget:
     """The linear learner's target for any expert (e.g. one whose reward is not linear in ``phi``).
 
-    ``lambda*`` is the batch MCE-IRL fit (L-BFGS, to convergence) from 0 to the expert's exact
-    feature expectations over ``P0``: the best linear explanation of the expert, reachable from
-    the learner's initialisation (as ``expert="optimal"`` of :func:`~torch_aitl.targets.make_target`).
+    ``lambda*`` is the batch MCE-IRL fit from 0 to the expert's exact feature expectations over
+    ``P0``: the best linear explanation of the expert, reachable from the learner's
+    initialisation. By default L-BFGS to convergence (``max_iter``); with ``fit_lr`` projected
+    gradient ascent inside Omega for ``fit_iters`` steps, as ``expert="optimal"`` of
+    :func:`~torch_aitl.targets.make_target` (a deterministic expert has no finite optimum).
 
     Raises:
         ValueError: ``lambda*`` lies outside Omega (``radius``).
     """
     starts = torch.nonzero(mdp.initial > 0).squeeze(-1)
     mu_e, v_e = _expert_parts(mdp, expert_policy, true_reward)
-    lam_star = batch_mce_irl_lbfgs(mdp, mu_e[starts], starts, weights=mdp.initial[starts], max_iter=max_iter)
+    if fit_lr is None:
+        lam_star = batch_mce_irl_lbfgs(mdp, mu_e[starts], starts, weights=mdp.initial[starts], max_iter=max_iter)
+    else:
+        lam_star = batch_mce_irl(mdp, mu_e[starts], starts, weights=mdp.initial[starts], lr=fit_lr, iters=fit_iters,
+                                 radius=radius)
     if lam_star.norm() > radius * (1 + 1e-9):
         raise ValueError(
             f"learner.radius: lambda* has norm {lam_star.norm():.4g} > radius {radius}; Omega must contain lambda*"

@@ -143,38 +143,67 @@ def _exact_soft_values(mdp: TabularMDP, r_sa: Tensor, depth: int) -> Tensor:
         lo, hi = layers.bounds[k], layers.bounds[k + 1]
         nxt = V.index_select(0, layers.succ[k])
         if layers.probs[k] is None:
-            nxt = nxt.unflatten(0, (A, hi - lo))  # (A, n, B)
+            nxt = nxt.view(A, hi - lo, -1)  # (A, n, B)
         else:
-            nxt = (nxt.unflatten(0, (A, K, hi - lo)) * layers.probs[k].unsqueeze(-1)).sum(1)
-        rk = r[lo:hi] if r.dim() == 2 else r[:, lo:hi]
-        V[lo:hi] = torch.logsumexp(torch.add(rk, nxt, alpha=mdp.gamma), dim=0)
+            nxt = (nxt.view(A, K, hi - lo, -1) * layers.probs[k].unsqueeze(-1)).sum(1)
+        Q = torch.add(r[lo:hi] if r.dim() == 2 else r[:, lo:hi], nxt, alpha=mdp.gamma)
+        # logsumexp over actions, by hand: everything is finite here, and it is a few ops cheaper.
+        m = Q.amax(0)
+        V[lo:hi] = torch.sub(Q, m).exp_().sum(0).log_().add_(m)
     return V.index_select(0, layers.inverse).T.reshape(*batch, S)
 
 
 def _outputs(mdp: TabularMDP, r_sa: Tensor, V: Tensor) -> tuple[Tensor, Tensor]:
     """``Q`` and ``log_policy`` ``(..., S, A)``: one (differentiable) backup of ``V``.
 
-    On the sparse form they are computed action-major (softmax over an outer dimension is
-    vectorised; over a trailing dimension of 3 it is not) and returned as ``(..., S, A)`` views.
+    On the sparse form they are computed state-major, ``(A, S, B)`` with the batch innermost
+    (the layout :func:`_exact_soft_values` leaves ``V`` in, so no transposition is needed; the
+    softmax over actions is then a vectorised reduction over an outer dimension, not one over a
+    trailing dimension of size 3), and returned as ``(..., S, A)`` views of that layout.
     """
     if not mdp.is_sparse:
         Q, _ = soft_bellman_backup(mdp, r_sa, V)
         return Q, torch.log_softmax(Q, dim=-1)
-    Qt = torch.add(r_sa.transpose(-1, -2), mdp._expect_next_t(V), alpha=mdp.gamma)  # (..., A, S)
-    return Qt.transpose(-1, -2), torch.log_softmax(Qt, dim=-2).transpose(-1, -2)
+    S, A = mdp.num_states, mdp.num_actions
+    batch = V.shape[:-1]
+    Vs = V.reshape(-1, S).T  # (S, B)
+    succ, probs = mdp._successors_t()
+    nxt = Vs.index_select(0, succ)
+    nxt = nxt.view(A, S, -1) if probs is None else (nxt.view(*probs.shape, -1) * probs.unsqueeze(-1)).sum(1)
+    if r_sa.stride(-1) == 0:  # a state reward broadcast over actions
+        r = r_sa[..., 0].reshape(-1, S).T.unsqueeze(0)  # (1, S, B)
+    else:
+        r = r_sa.reshape(-1, S, A).permute(2, 1, 0)  # (A, S, B)
+    Qs = torch.add(r, nxt, alpha=mdp.gamma)  # (A, S, B)
+    lp = torch.log_softmax(Qs, dim=0)
+    return Qs.permute(2, 1, 0).reshape(*batch, S, A), lp.permute(2, 1, 0).reshape(*batch, S, A)
 
 
 def _finite_horizon(mdp: TabularMDP, r_sa: Tensor, horizon: int) -> SoftVIResult:
-    """Time-indexed soft backups ``V_H = 0``, ``Q_t = r + gamma T V_{t+1}``, ``V_t = logsumexp_a Q_t``."""
+    """Time-indexed soft backups ``V_H = 0``, ``Q_t = r + gamma T V_{t+1}``, ``V_t = logsumexp_a Q_t``.
+
+    On the sparse form the backups run action-major (``(..., A, S)``: the sums over actions are
+    vectorised) and the outputs are ``(..., H, S, A)`` views of that layout.
+    """
     V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
     Qs, Vs = [], []
-    for _ in range(horizon):
-        Q, V = soft_bellman_backup(mdp, r_sa, V)
-        Qs.append(Q)
-        Vs.append(V)
-    Q = torch.stack(Qs[::-1], dim=-3)  # (..., H, S, A)
+    if mdp.is_sparse:
+        r_t = r_sa.transpose(-1, -2)  # (..., A, S)
+        for _ in range(horizon):
+            Qt = torch.add(r_t, mdp._expect_next_t(V), alpha=mdp.gamma)
+            V = torch.logsumexp(Qt, dim=-2) * mdp.nonterminal
+            Qs.append(Qt)
+            Vs.append(V)
+        Qt = torch.stack(Qs[::-1], dim=-3)  # (..., H, A, S)
+        Q, log_policy = Qt.transpose(-1, -2), torch.log_softmax(Qt, dim=-2).transpose(-1, -2)
+    else:
+        for _ in range(horizon):
+            Q, V = soft_bellman_backup(mdp, r_sa, V)
+            Qs.append(Q)
+            Vs.append(V)
+        Q = torch.stack(Qs[::-1], dim=-3)  # (..., H, S, A)
+        log_policy = torch.log_softmax(Q, dim=-1)
     V = torch.stack(Vs[::-1], dim=-2)  # (..., H, S)
-    log_policy = torch.log_softmax(Q, dim=-1)
     return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=horizon)
 
 

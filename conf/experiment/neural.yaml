@@ -1,9 +1,9 @@
 # @package _global_
-# Neural reward features (docs/neural.md): the carpool car world, whose true reward is not linear
+# Neural reward features (README, Neural reward features): the carpool car world, whose true reward is not linear
 # in the features, and an MLP reward learner. One run, logged like any other:
 #   python train.py experiment=neural                          # MLP learner, assistive teacher
 #   python train.py experiment=neural teacher=agnostic reward=linear
-# The figures and numbers of docs/neural.md (linear vs MLP, assistive vs agnostic):
+# The figures and numbers of README, Neural reward features (linear vs MLP, assistive vs agnostic):
 #   python scripts/neural_experiment.py
 defaults:
   - override /env: car_nonlinear

@@ -1,7 +1,7 @@
 # Your own reward module, no library change needed:
 #   python train.py reward=custom reward.model._target_=my_pkg.rewards.MyReward +reward.model.width=64
 # The class is built as _target_(num_features=d, **other model keys) and must map features (S, d)
-# to rewards (S,) (torch_aitl.rewards; docs/neural.md). The rest is as reward=mlp.
+# to rewards (S,) (torch_aitl.rewards; README, Neural reward features). The rest is as reward=mlp.
 name: custom
 model:
   _target_: ???

@@ -1,4 +1,4 @@
-# A reward network R_theta(phi(s)) learned by sequential MCE-IRL (torch_aitl.neural; docs/neural.md):
+# A reward network R_theta(phi(s)) learned by sequential MCE-IRL (torch_aitl.neural; README, Neural reward features):
 # theta <- theta - eta_t J^T (rho^{pi_t, s_0} - rho^xi). learner.schedule still applies; learner.eta,
 # learner.radius and learner.init.{method, lr, iters} are the linear learner's and are not used.
 name: mlp
