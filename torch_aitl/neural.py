@@ -88,7 +88,7 @@ def start_occupancies(mdp: TabularMDP, policy: Tensor, starts: Tensor) -> Tensor
     return occupancy_from(mdp, policy.unsqueeze(-3), onehot)
 
 
-def shaping_free_projector(mdp: TabularMDP, rel_tol: float = 1e-9) -> Tensor:
+def shaping_free_projector(mdp: TabularMDP, rel_tol: float | None = None) -> Tensor:
     """``(S, S)`` orthogonal projector removing the rewards that change no soft-optimal policy.
 
     Adding ``F(s) = Phi(s) - gamma sum_s' T(s'|s,a) Phi(s')`` to a state reward leaves every soft
@@ -100,8 +100,11 @@ def shaping_free_projector(mdp: TabularMDP, rel_tol: float = 1e-9) -> Tensor:
     forward) ``F`` is any function of (lane, row) on rows 1..9 and anything on row 0 (no action
     leads there), and ``P`` keeps, for rows 1..9, half the difference between the two columns.
 
-    Dense linear algebra on ``(A S, S)``: small MDPs only.
+    Dense linear algebra on ``(A S, S)``: small MDPs only. ``rel_tol`` (default 1e-9 in float64,
+    1e-4 otherwise) decides which singular values count as zero.
     """
+    if rel_tol is None:
+        rel_tol = 1e-9 if mdp.dtype == torch.float64 else 1e-4
     S, A = mdp.num_states, mdp.num_actions
     T = mdp.dense_transitions()
     live = mdp.nonterminal.bool()

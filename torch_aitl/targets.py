@@ -72,8 +72,15 @@ def fisher_matrix(mdp: TabularMDP, lam: Tensor, start: Tensor | None = None) -> 
     return 0.5 * (H + H.T)
 
 
-def identifiable_projector(H: Tensor, rel_tol: float = 1e-9) -> Tensor:
-    """``(d, d)`` orthogonal projector onto the range of the PSD matrix ``H``."""
+def identifiable_projector(H: Tensor, rel_tol: float | None = None) -> Tensor:
+    """``(d, d)`` orthogonal projector onto the range of the PSD matrix ``H``.
+
+    Eigenvalues below ``rel_tol`` times the largest count as zero; the default follows the
+    dtype's round-off (1e-9 in float64, 1e-4 in float32, where the null directions' eigenvalues
+    come out at ~1e-6 rather than ~1e-16).
+    """
+    if rel_tol is None:
+        rel_tol = 1e-9 if H.dtype == torch.float64 else 1e-4
     evals, evecs = torch.linalg.eigh(H)
     keep = evals > rel_tol * evals.abs().max().clamp_min(1e-300)
     U = evecs[:, keep]
