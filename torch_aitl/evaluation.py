@@ -93,8 +93,8 @@ def _forward_layered(mdp: TabularMDP, policy: Tensor, rhs: Tensor) -> Tensor:
 
     Internally state-major with the batch innermost, ``X (S, k, B)`` in depth order, so every
     gather moves whole rows, every layer is a contiguous block and the policy weights broadcast
-    over a middle dimension. Terminal states come first in depth order and are never updated, so
-    their policy rows need no masking here.
+    over the middle dimension. Terminal states come first in depth order and are never updated,
+    so their policy rows need no masking here.
     """
     L = mdp._layers()
     A, K = L.shape
@@ -105,14 +105,20 @@ def _forward_layered(mdp: TabularMDP, policy: Tensor, rhs: Tensor) -> Tensor:
         X = rhs.index_select(0, L.order).unsqueeze(-1).expand(S, k, B).contiguous()
     else:
         X = rhs.expand(*batch, S, k).reshape(B, S, k).permute(1, 2, 0).index_select(0, L.order)
-    w = _state_major(policy, L.order, batch).unsqueeze(-2)  # (A, S, 1, B)
+    w = _state_major(policy, L.order, batch)  # (A, S, B)
+    if L.probs_all is not None:
+        w = (w.unsqueeze(1) * L.probs_all.unsqueeze(-1)).flatten(0, 1)  # (A*K, S, B)
+    if L.merged is not None:  # add up the weights of repeated successors, then gather each once
+        width, slot, succ = L.merged
+        w = torch.zeros(width * S, B, dtype=w.dtype, device=w.device).index_add_(0, slot, w.reshape(-1, B))
+        w = w.view(width, S, B)
+    else:
+        width, succ = A * K, L.succ
+    w = w.unsqueeze(-2)  # (width, S, 1, B)
     for d in range(1, L.depth + 1):
         lo, hi = L.bounds[d], L.bounds[d + 1]
-        wk = w[:, lo:hi]  # (A, n, 1, B)
-        if L.probs[d] is not None:
-            wk = (wk.unsqueeze(1) * L.probs[d][..., None, None]).flatten(0, 1)  # (A*K, n, 1, B)
-        nxt = X.index_select(0, L.succ[d]).view(A * K, hi - lo, k, B)
-        X[lo:hi].add_((nxt * wk).sum(0), alpha=mdp.gamma)
+        nxt = X.index_select(0, succ[d]).view(width, hi - lo, k, B)
+        X[lo:hi].add_((nxt * w[:, lo:hi]).sum(0), alpha=mdp.gamma)
     return X.index_select(0, L.inverse).permute(2, 0, 1).reshape(*batch, S, k)
 
 

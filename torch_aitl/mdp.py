@@ -18,6 +18,11 @@ Transitions come in one of two forms:
 Planning and evaluation code only touches transitions through :meth:`TabularMDP.expect_next`
 (``sum_s' T(s'|s,a) V(s')``) and :meth:`TabularMDP.push_forward` (``sum_{s,a} d(s,a) T(s'|s,a)``),
 so both forms go through one code path.
+
+Structure the solvers exploit, found once per MDP and cached: :attr:`TabularMDP.depth`, the most
+steps any trajectory takes before a terminal state (``None`` if unbounded). With a bounded depth
+``D`` every solve is exact after ``D`` sweeps, and on the sparse form :class:`Layers` (the states
+sorted by depth) lets a sweep update each state once.
 """
 
 from __future__ import annotations
@@ -431,12 +436,20 @@ class Layers:
     * ``order (S,)``: sorted position -> state; ``inverse (S,)``: state -> sorted position.
     * ``bounds``: ``D + 2`` slice boundaries (python ints).
     * ``succ[k]``: the successors of slice ``k`` in sorted positions, ``(A, K, n)`` flattened.
-    * ``probs[k]``: their probabilities ``(A, K, n)``, or ``None`` when deterministic (K = 1).
+    * ``probs[k]``: their probabilities ``(A, K, n)``, or ``None`` when deterministic (K = 1);
+      ``probs_all``: all of them, ``(A, K, S)`` in depth order (or ``None``).
     * ``shape``: ``(A, K)``.
+    * ``merged``: ``None``, or, when the ``A K`` successors of a state repeat (in the car world
+      ``left`` and ``straight`` lead to the same cell from the left column), the ``M < A K``
+      distinct successors of every state: ``(M, slot, uniq)`` with ``slot (A K S,)`` the index of
+      each ``(a, k, s)`` in an ``(M, S)`` table and ``uniq[k]`` the distinct successors of slice
+      ``k``, ``(M, n)`` flattened. Policy evaluation sums the weights of repeated successors
+      first (one ``index_add``) and then gathers ``M`` rows per state instead of ``A K``.
     """
 
-    def __init__(self, order, inverse, bounds, succ, probs, shape):
-        self.order, self.inverse, self.bounds, self.succ, self.probs, self.shape = order, inverse, bounds, succ, probs, shape
+    def __init__(self, order, inverse, bounds, succ, probs, shape, merged=None, probs_all=None):
+        self.order, self.inverse, self.bounds, self.shape = order, inverse, bounds, shape
+        self.succ, self.probs, self.merged, self.probs_all = succ, probs, merged, probs_all
 
     @staticmethod
     @torch.no_grad()
@@ -453,17 +466,38 @@ class Layers:
         A = mdp.num_actions
         det = mdp._successors()
         if det is not None:
-            nxt, probs = inverse[det.reshape(-1, A, 1)], None  # (S, A, 1)
+            states, probs = det.reshape(-1, A, 1), None  # (S, A, 1)
         else:
-            nxt, probs = inverse[mdp.next_states], mdp.next_probs
-        K = nxt.shape[-1]
-        nxt, probs = nxt[order].permute(1, 2, 0), None if probs is None else probs[order].permute(1, 2, 0)  # (A, K, S)
+            states, probs = mdp.next_states, mdp.next_probs
+        K = states.shape[-1]
+        states = states[order].permute(1, 2, 0)  # (A, K, S), sorted
+        probs = None if probs is None else probs[order].permute(1, 2, 0)
+        nxt = inverse[states]  # successors in sorted positions
         succ, prob = [None], [None]
         for k in range(1, D + 1):
             lo, hi = bounds[k], bounds[k + 1]
             succ.append(nxt[..., lo:hi].reshape(-1))
             prob.append(None if probs is None else probs[..., lo:hi].contiguous())
-        return Layers(order, inverse, bounds, succ, prob, (A, K))
+        probs = None if probs is None else probs.contiguous()
+        return Layers(order, inverse, bounds, succ, prob, (A, K), Layers._merge(nxt.reshape(A * K, -1), bounds), probs)
+
+    @staticmethod
+    def _merge(nxt: Tensor, bounds: list[int]):
+        """Distinct successors per state (sorted positions ``nxt (A K, S)``), or ``None`` if none repeat."""
+        J, S = nxt.shape
+        srt, perm = torch.sort(nxt, dim=0, stable=True)
+        first = torch.ones_like(srt, dtype=torch.bool)
+        first[1:] = srt[1:] != srt[:-1]
+        rank = first.long().cumsum(0) - 1  # distinct-successor index of each sorted slot
+        M = int(rank[-1].max()) + 1
+        if M >= J:
+            return None
+        slot_m = torch.empty_like(rank).scatter_(0, perm, rank)  # (J, S): slot -> distinct index
+        uniq = srt[:1].expand(M, S).clone()  # unused entries repeat the first successor (weight 0)
+        uniq.scatter_(0, torch.where(first, rank, 0), torch.where(first, srt, srt[:1].expand(J, S)))
+        states = torch.arange(S, device=nxt.device)
+        slot = (slot_m * S + states).reshape(-1)  # into an (M, S) table, flattened
+        return M, slot, [None] + [uniq[:, bounds[k]: bounds[k + 1]].reshape(-1) for k in range(1, len(bounds) - 1)]
 
     @property
     def depth(self) -> int:

@@ -17,6 +17,11 @@ Gradients w.r.t. the reward, two ways (``grad=``):
 
 ``Q``, ``policy`` and ``log_policy`` are one ordinary (differentiable) Bellman backup of the
 fixed-point ``V``, so they get correct gradients in both modes.
+
+On an MDP of bounded :attr:`~torch_aitl.mdp.TabularMDP.depth` ``D`` (the car world: ``D = rows``)
+``D`` backups from 0 are exact: they run with no stopping test, and on the sparse form each
+state is backed up once, in order of depth. ``horizon=H`` gives the finite-horizon, time-indexed
+solution instead (imitation's ``mce_partition_fh``).
 """
 
 from __future__ import annotations

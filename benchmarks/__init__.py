@@ -1,0 +1,1 @@
+"""torch-aitl benchmark suite: `python -m benchmarks.run` (see benchmarks/run.py)."""

@@ -1,0 +1,44 @@
+"""Smoke test of the benchmark suite: ``python -m benchmarks.run --quick`` runs every benchmark at
+tiny sizes and writes its markdown report (the real figures: benchmarks/results.md)."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_quick_benchmark_run_prints_and_writes_every_table(tmp_path):
+    out = tmp_path / "results.md"
+    # Keep the smoke test off a separately installed imitation: its own baseline (a numpy
+    # reference of the same recursions) is enough to exercise the comparison code.
+    env = dict(os.environ, AITL_IMITATION_PYTHON=str(tmp_path / "none"))
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.run", "--quick", "--out", str(out)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = out.read_text()
+    for title in ("### 1. Paper experiment", "### 2. Soft VI + feature expectations", "### 3. Pool scoring",
+                  "### 4. Finite-horizon soft VI", "### 5. Batched soft VI"):
+        assert title in text and title in proc.stdout
+    for fact in ("| nproc |", "| cpu |", "| torch |"):
+        assert fact in text
+    # The comparisons agree: batched vs one run at a time, dense vs sparse, imitation (or its stand-in).
+    exp = text.split("### 1.")[1].split("###")[0]
+    worst = float(exp.split("step): ")[1].split(".\n")[0])
+    assert worst < 1e-9
+    cmp_row = [line for line in text.split("### 4.")[1].splitlines() if line.startswith("| 161 |")][0]
+    assert all(float(x) < 1e-10 for x in cmp_row.split("|")[-2].split(","))
+
+
+def test_unknown_benchmark_is_refused(tmp_path, capsys):
+    sys.path.insert(0, ROOT)
+    try:
+        from benchmarks.run import main
+    finally:
+        sys.path.remove(ROOT)
+    with pytest.raises(SystemExit) as err:
+        main(["--quick", "--only", "nope", "--out", str(tmp_path / "r.md")])
+    assert err.value.code == 2 and "unknown benchmarks" in capsys.readouterr().err
+    assert not (tmp_path / "r.md").exists()
