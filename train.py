@@ -3,6 +3,7 @@
 import sys
 
 import hydra
+import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
@@ -14,6 +15,7 @@ from torch_aitl.runner import run
 def main(cfg: DictConfig) -> dict:
     try:
         validate(cfg)
+        torch.set_num_threads(int(cfg.threads))
         summary = run(cfg, HydraConfig.get().runtime.output_dir)
     except (ConfigError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)

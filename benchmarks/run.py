@@ -3,7 +3,7 @@
 Prints one markdown table per benchmark and writes them, with the machine, to
 ``benchmarks/results.md`` (``--out``). Every figure is the median of ``--repeats`` runs (fewer for
 the slowest baselines, as each table says) measured in this process, each compared with its
-baseline in the same run. docs/performance.md explains the numbers.
+baseline in the same run. The README section "Performance and scale" explains the numbers.
 
 1. ``experiment``: the paper experiment (30 runs x {assistive, agnostic} x 300 steps, default
    pool) as one batched program (:func:`torch_aitl.experiment.run_batched`) vs the same

@@ -13,6 +13,7 @@ seed: 0               # seeds every run's stream (run r: SeedSequence(seed, spaw
 init_tasks: [0, 1, 2, 3]   # the learner's initial skills: batch MCE-IRL on these tasks' start states
 device: cpu
 dtype: float64
+threads: 1            # torch intra-op threads: 1 is fastest at the paper's size (README, Performance)
 resume: null          # a run directory: continue its interrupted run from checkpoint.pt
 
 expert:

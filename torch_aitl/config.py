@@ -47,6 +47,7 @@ def validate(cfg: Mapping) -> None:
     _number(cfg, "steps", lo=1, integer=True, allowed="an integer >= 1 (demonstrations per run)")
     _number(cfg, "runs", lo=1, integer=True, allowed="an integer >= 1")
     _number(cfg, "seed", lo=0, integer=True, allowed="an integer >= 0")
+    _number(cfg, "threads", lo=1, integer=True, allowed="an integer >= 1 (torch intra-op threads)")
     _need(OmegaConf.select(cfg, "dtype") in ("float64", "float32"), "dtype", OmegaConf.select(cfg, "dtype"),
           "one of ['float32', 'float64']")
     device = str(OmegaConf.select(cfg, "device"))

@@ -8,5 +8,5 @@ slip: 0.0             # probability an action is replaced by a uniform one (0: d
 normalize_weights: true
 weights: null         # null: Table 1
 lanes: null           # null: the defaults of NOTES.md
-lanes_per_task: 1     # lanes drawn per task: 161 states at 1, ~10^6 at 6250 (docs/performance.md)
+lanes_per_task: 1     # lanes drawn per task: 161 states at 1, ~10^6 at 6250 (README, Performance and scale)
 sparse: true          # transitions as sparse successors (false: the dense (S, A, S) tensor)
