@@ -10,6 +10,7 @@ from .demonstrations import (
 from .evaluation import (
     ConvergenceError,
     feature_expectations,
+    finite_horizon_occupancy,
     occupancy_from,
     policy_value,
     state_occupancies,
@@ -23,7 +24,7 @@ __version__ = "0.1.0"
 __all__ = [
     "ConvergenceError", "Demonstrations", "SoftVIResult", "TabularMDP",
     "causal_log_likelihood", "discounted_feature_counts", "expected_causal_log_likelihood",
-    "feature_expectations", "load_demonstrations", "occupancy_from", "policy_value",
+    "feature_expectations", "finite_horizon_occupancy", "load_demonstrations", "occupancy_from", "policy_value",
     "sample_trajectories", "save_demonstrations", "soft_value_iteration", "state_occupancies",
     "value_iteration",
 ]

@@ -78,8 +78,8 @@ class Experiment:
             if f not in names:
                 raise ValueError(f"metrics.feature_gaps: unknown feature {f!r}; expected one of {names}")
         for k in list(probes.mu_tasks) + list(probes.feature_gaps.values()):
-            if not 0 <= k < world.num_lanes:
-                raise ValueError(f"metrics: unknown task index {k}; expected 0..{world.num_lanes - 1}")
+            if not 0 <= k < world.num_tasks:
+                raise ValueError(f"metrics: unknown task index {k}; expected 0..{world.num_tasks - 1}")
 
     @property
     def runs(self) -> int:
@@ -267,8 +267,8 @@ def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, r
     d = mdp.num_features
     tasks = [int(k) for k in init_tasks]
     for k in tasks:
-        if not 0 <= k < world.num_lanes:
-            raise ValueError(f"init_tasks: unknown task index {k}; expected 0..{world.num_lanes - 1}")
+        if not 0 <= k < world.num_tasks:
+            raise ValueError(f"init_tasks: unknown task index {k}; expected 0..{world.num_tasks - 1}")
     if not tasks:
         return torch.zeros(runs, d, dtype=mdp.dtype, device=mdp.device)
     starts = world.start_states[tasks]

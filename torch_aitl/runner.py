@@ -173,7 +173,7 @@ def _figures(out_dir: str, exp: Experiment, tb: TensorBoardLog | None) -> None:
     fig.savefig(os.path.join(out_dir, "convergence.png"), dpi=110)
     init = "".join(f"T{k}" for k in exp.init_tasks) or "none"
     fig2 = curriculum_figure({f"{k}, initial skills {init}": v["task"] for k, v in tables.items()},
-                             num_tasks=exp.world.num_lanes)
+                             num_tasks=exp.world.num_tasks)
     fig2.savefig(os.path.join(out_dir, "curriculum.png"), dpi=110)
     if tb is not None:
         tb.add_figure("figures/convergence", fig, exp.t)
