@@ -96,7 +96,7 @@ def test_tiny_train_writes_event_files_and_metrics(tmp_path):
 
 @pytest.mark.parametrize(
     "override, needle",
-    [("teacher=oracle", "teacher"), ("steps=0", "steps"), ("learner.eta=-1", "learner.eta"), ("init_tasks=[0,9]", "init_tasks")],
+    [("teacher=oracle", "teacher"), ("reward=foo", "reward"), ("steps=0", "steps"), ("learner.eta=-1", "learner.eta"), ("init_tasks=[0,9]", "init_tasks")],
 )
 def test_bad_configs_exit_nonzero_with_a_clear_message(tmp_path, override, needle):
     res = _train(tmp_path, override, "logging.progress=false", check=False)
