@@ -132,14 +132,14 @@ def _paper_configs(steps: int, runs: int):
 def bench_experiment(quick: bool, repeats: int) -> Table:
     from torch.profiler import profile
 
-    from torch_aitl.experiment import build_experiment, run_batched
+    from torch_aitl.experiment import build_experiment, build_experiments, run_batched
 
     steps, runs = (3, 2) if quick else (300, 30)
     cfgs = _paper_configs(steps, runs)
     build_experiment(cfgs[0])  # one-time imports (torch.optim loads torch._dynamo) out of the timings
 
     def batched():
-        return run_batched([build_experiment(c) for c in cfgs])
+        return run_batched(build_experiments(cfgs))
 
     def per_teacher():
         return [build_experiment(c).run() for c in cfgs]
@@ -148,7 +148,16 @@ def bench_experiment(quick: bool, repeats: int) -> Table:
         return [[build_experiment(c, run_ids=[r]).run() for r in range(runs)] for c in cfgs]
 
     t_batched, hist = timed(batched, repeats)
+    t_build, _ = timed(lambda: build_experiments(cfgs), repeats)
     t_teacher, _ = timed(per_teacher, repeats)
+    import torch_aitl.learners as learners_mod  # the same program with the two-step refresh (no fused pass)
+
+    fused_on = learners_mod.supports_fused
+    learners_mod.supports_fused = lambda mdp: False
+    try:
+        t_unfused, _ = timed(batched, repeats)
+    finally:
+        learners_mod.supports_fused = fused_on
     base_repeats = 1 if quick else max(1, min(3, repeats))
     t_single, single = timed(one_at_a_time, base_repeats, warmup=0)
     worst = 0.0
@@ -170,14 +179,18 @@ def bench_experiment(quick: bool, repeats: int) -> Table:
         f"1. Paper experiment: {runs} runs x {{assistive, agnostic}} x {steps} steps (build included)",
         ["program", "wall time (median)", "repeats", "per step (both teachers)", "speed-up vs one run at a time"],
     )
-    tab.rows.append(["one batched program (`run_batched`, one (2R, S) soft VI + solve per step)", fmt_s(t_batched),
+    tab.rows.append(["one batched program (`build_experiments` + `run_batched`: one fused (2R, S) soft VI + evaluation pass per step)", fmt_s(t_batched),
                      repeats, fmt_s(t_batched / steps), f"**{t_single / t_batched:.1f}x**"])
+    tab.rows.append(["the same, refresh in two steps (`soft_value_iteration` then `solve_forward`, no fused pass)",
+                     fmt_s(t_unfused), repeats, fmt_s(t_unfused / steps), f"{t_single / t_unfused:.1f}x"])
     tab.rows.append(["batched per teacher (two `Experiment.run`, R runs each)", fmt_s(t_teacher), repeats,
                      fmt_s(t_teacher / steps), f"{t_single / t_teacher:.1f}x"])
     tab.rows.append([f"one run at a time ({2 * runs} x `build_experiment(cfg, run_ids=[r]).run()`)", fmt_s(t_single),
                      base_repeats, fmt_s(t_single / steps), "1.0x"])
     tab.notes += [
-        f"{total} (run, step) updates; batched: {total / t_batched:,.0f} per second.",
+        f"{total} (run, step) updates; batched: {total / t_batched:,.0f} per second. Of the batched program's time, "
+        f"{fmt_s(t_build)} (median) is the set-up (`build_experiments`: world, target and initial fit built once "
+        f"for both teachers); one run at a time builds each run's own.",
         f"Largest difference between the batched and the one-at-a-time metrics (every metric, run and step): {worst:.1e}.",
         f"torch.profiler: {ops:.0f} aten operations per step of the two teachers (batched per teacher), "
         f"i.e. {fmt_s(t_teacher / steps / max(ops, 1))} of wall time per operation: per-op overhead, not FLOPs.",

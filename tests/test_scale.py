@@ -361,6 +361,43 @@ def test_run_batched_equals_running_each_experiment_alone():
             torch.testing.assert_close(B[k], A[k], rtol=0, atol=1e-12)
 
 
+def test_build_experiments_shares_the_set_up_and_changes_no_number():
+    from torch_aitl.experiment import build_experiment, build_experiments, run_batched
+
+    cfgs = [_cfg("assistive"), _cfg("agnostic"), dict(_cfg("assistive"), env={"slip": 0.1})]
+    shared = build_experiments(cfgs)
+    assert shared[0].world is shared[1].world and shared[0].target is shared[1].target
+    assert shared[2].world is not shared[0].world  # another env section: its own world and target
+    assert shared[0].learner.params is not shared[1].learner.params  # each learner its own tensor
+    alone = [build_experiment(c).run() for c in cfgs]
+    for a, b in zip(alone, run_batched(shared)):
+        A, B = a.stacked(), b.stacked()
+        assert A.keys() == B.keys()
+        for k in A:
+            torch.testing.assert_close(B[k], A[k], rtol=0, atol=1e-12)
+
+
+def test_sampled_pre_training_is_not_shared_so_every_stream_stays_in_step():
+    from torch_aitl.experiment import build_experiment, build_experiments
+
+    cfgs = [dict(_cfg(t), learner={"init": {"demos_per_task": 2}}) for t in ("assistive", "agnostic")]
+    for a, b in zip(build_experiments(cfgs), (build_experiment(c) for c in cfgs)):
+        torch.testing.assert_close(a.learner.params, b.learner.params, rtol=0, atol=0)
+        A, B = a.run().stacked(), b.run().stacked()
+        for k in A:
+            torch.testing.assert_close(A[k], B[k], rtol=0, atol=0)
+
+
+def test_run_batched_evaluates_the_metrics_of_a_group_once(monkeypatch):
+    from torch_aitl.experiment import Experiment, build_experiments, run_batched
+
+    calls = []
+    real = Experiment._metric_table
+    monkeypatch.setattr(Experiment, "_metric_table", lambda self, lam, st: calls.append(lam.shape[0]) or real(self, lam, st))
+    run_batched(build_experiments([_cfg("assistive", steps=3, runs=2), _cfg("agnostic", steps=3, runs=3)]))
+    assert calls == [2, 3] + [5] * 3  # step 0 per experiment, then one (2 + 3)-row table per step
+
+
 def test_refresh_together_equals_refresh():
     world = make_car_world(seed=1)
     mdp, er = world.mdp, world.reward()

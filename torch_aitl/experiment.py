@@ -7,6 +7,7 @@ at once and returns a :class:`History` of per-(step, run) metrics. ``train.py`` 
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
@@ -71,6 +72,7 @@ class Experiment:
         self.world, self.target, self.learner, self.teacher = world, target, learner, teacher
         self.steps, self.probes, self.run_ids = steps, probes, run_ids
         self.t = 0
+        self._probe_index = None
         self.init_tasks: list[int] = []
         self.last_choice = None
         names = world.feature_names
@@ -92,22 +94,47 @@ class Experiment:
 
     def metrics(self) -> dict[str, Tensor]:
         """Current metrics, each ``(R,)``."""
-        mdp, tgt, st = self.world.mdp, self.target, self.learner.stats
-        out = {"lambda_dist": (self.learner.params - tgt.lam_star).norm(dim=-1)}
+        tgt = self.target
+        names, table = self._metric_table(self.learner.params, self.learner.stats)
+        out = dict(zip(names, table.unbind(-1)))
         if getattr(tgt, "reward_star", None) is not None:  # a reward module: theta* is not identifiable
             diff = self.learner.reward() - tgt.reward_star
             out["reward_dist"] = diff.norm(dim=-1)
             if tgt.reward_projector is not None:  # without the directions that change no policy
                 out["reward_dist_id"] = (diff @ tgt.reward_projector).norm(dim=-1)
-        starts = self.world.start_states
-        for k in self.probes.mu_tasks:
-            s = starts[k]
-            out[f"mu_dist_T{k}"] = (st.mu[:, s] - tgt.mu_star[s]).norm(dim=-1)
-        for f, k in self.probes.feature_gaps.items():
-            s, j = starts[k], self.world.feature_names.index(f)
-            out[f"mu_gap_{f}"] = (st.mu[:, s, j] - tgt.mu_star[s, j]).abs()
-        out["value_gap"] = (tgt.expert_value - st.value) @ mdp.initial
         return out
+
+    def _metric_table(self, lam: Tensor, st) -> tuple[list[str], Tensor]:
+        """The metrics every learner has, for parameters ``lam (B, d)`` and their stats: the column
+        names and one ``(B, C)`` table, in as few tensor operations as possible (:func:`run_batched`
+        evaluates it for several experiments at once)."""
+        tgt, probes = self.target, self.probes
+        if self._probe_index is None:
+            starts, names = self.world.start_states, self.world.feature_names
+            mu_states = starts[list(probes.mu_tasks)]
+            gap_states = starts[list(probes.feature_gaps.values())]
+            gap_feats = torch.tensor([names.index(f) for f in probes.feature_gaps], device=starts.device)
+            self._probe_index = (mu_states, tgt.mu_star[mu_states], gap_states, gap_feats,
+                                 tgt.mu_star[gap_states, gap_feats], tgt.expert_value @ self.world.mdp.initial)
+        mu_states, mu_ref, gap_states, gap_feats, gap_ref, expert_v0 = self._probe_index
+        cols = [(lam - tgt.lam_star).norm(dim=-1, keepdim=True),
+                (st.mu[:, mu_states] - mu_ref).norm(dim=-1),  # (B, P)
+                (st.mu[:, gap_states, gap_feats] - gap_ref).abs(),  # (B, F)
+                (expert_v0 - st.value @ self.world.mdp.initial).unsqueeze(-1)]
+        names = (["lambda_dist"] + [f"mu_dist_T{k}" for k in probes.mu_tasks]
+                 + [f"mu_gap_{f}" for f in probes.feature_gaps] + ["value_gap"])
+        return names, torch.cat(cols, dim=-1)
+
+    def _shares_metrics(self, other: "Experiment") -> bool:
+        """Whether ``other``'s metric table is this one's formula (same world, target and probes)."""
+        a, b = self.target, other.target
+        return (self.world is other.world or self.world.mdp is other.world.mdp
+                or (self.world.start_states.equal(other.world.start_states)
+                    and self.world.feature_names == other.world.feature_names
+                    and torch.equal(self.world.mdp.initial, other.world.mdp.initial))) and (
+            tuple(self.probes.mu_tasks) == tuple(other.probes.mu_tasks)
+            and dict(self.probes.feature_gaps) == dict(other.probes.feature_gaps)
+            and all(torch.equal(getattr(a, k), getattr(b, k)) for k in ("lam_star", "mu_star", "expert_value")))
 
     def step(self) -> dict[str, Tensor]:
         """Give one demonstration to every run and update; returns this step's metrics and choices."""
@@ -131,8 +158,8 @@ class Experiment:
         self.last_choice = choice
         return choice, eta, pending
 
-    def _report(self, choice: Any, eta: float) -> dict[str, Tensor]:
-        out = self.metrics()
+    def _report(self, choice: Any, eta: float, metrics: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+        out = self.metrics() if metrics is None else metrics
         out["task"] = self.world.task_of(choice.starts)
         out["eta"] = torch.full((self.runs,), eta, dtype=self.world.mdp.dtype, device=self.world.mdp.device)
         out.update(choice.extras)
@@ -206,15 +233,27 @@ def run_batched(experiments: Sequence[Experiment], callbacks: Sequence[Callable 
     recorders = [e._recorder(cb) for e, cb in zip(experiments, callbacks)]
     learners = [e.learner for e in experiments]
     groups = batch_groups(learners)
+    # Within a group, the experiments whose metrics are one formula are also evaluated together.
+    shared = {i: all(experiments[g[0]]._shares_metrics(experiments[j]) for j in g) for g in groups for i in g}
     while True:
         active = [i for i, e in enumerate(experiments) if e.t < e.steps]
         if not active:
             break
         taught = {i: experiments[i]._teach(refresh=False) for i in active}
-        pending = [[i for i in g if i in taught and taught[i][2]] for g in groups]
-        refresh_together(learners, [g for g in pending if g])
+        pending = [g for g in ([i for i in g if i in taught and taught[i][2]] for g in groups) if g]
+        stats = refresh_together(learners, pending)
+        metrics = {}
+        for g, st in zip(pending, stats):
+            if len(g) > 1 and shared[g[0]]:
+                lam = torch.cat([learners[i].params for i in g])
+                names, table = experiments[g[0]]._metric_table(lam, st)  # (sum R, C)
+                lo = 0
+                for i in g:
+                    hi = lo + experiments[i].runs
+                    metrics[i] = dict(zip(names, table[lo:hi].unbind(-1)))
+                    lo = hi
         for i in active:
-            recorders[i][1](experiments[i].t, experiments[i]._report(*taught[i][:2]))
+            recorders[i][1](experiments[i].t, experiments[i]._report(*taught[i][:2], metrics.get(i)))
     return [h for h, _ in recorders]
 
 
@@ -292,8 +331,44 @@ def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, r
     return fit(mu)
 
 
-def build_experiment(cfg: Mapping, run_ids: list[int] | None = None) -> Experiment:
-    """Build an :class:`Experiment` from a config mapping (see ``conf/config.yaml`` for the keys)."""
+def _plain(x: Any) -> Any:
+    """A config subtree as plain, hashable-by-json data (dicts sorted, sequences as lists)."""
+    if isinstance(x, Mapping):
+        return {str(k): _plain(v) for k, v in sorted(x.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(x, (list, tuple)) or type(x).__name__ == "ListConfig":
+        return [_plain(v) for v in x]
+    return x
+
+
+def _memo(shared: dict | None, key: tuple, make: Callable[[], Any]) -> Any:
+    """``make()``, or its earlier result for the same ``key`` when a ``shared`` cache is given."""
+    if shared is None:
+        return make()
+    k = json.dumps(_plain(list(key)), sort_keys=True, default=str)
+    if k not in shared:
+        shared[k] = make()
+    return shared[k]
+
+
+def build_experiments(cfgs: Sequence[Mapping], run_ids: list[int] | None = None) -> list[Experiment]:
+    """Build several experiments (e.g. one per teacher) that share what their configs share.
+
+    The world, the teaching target and the learner's initial parameters are built once for all
+    the configs whose ``env`` (and ``expert``, ``init_tasks``, ``learner.init``) sections agree,
+    and the experiments hold the same objects: the set-up half of one batched program for
+    :func:`run_batched`. Each experiment is the one :func:`build_experiment` would build alone
+    (the shared parts draw no random numbers, so every run's stream is untouched).
+    """
+    shared: dict = {}
+    return [build_experiment(c, run_ids, shared=shared) for c in cfgs]
+
+
+def build_experiment(cfg: Mapping, run_ids: list[int] | None = None, *, shared: dict | None = None) -> Experiment:
+    """Build an :class:`Experiment` from a config mapping (see ``conf/config.yaml`` for the keys).
+
+    ``shared``: a cache that :func:`build_experiments` passes to reuse the world, target and
+    initial parameters across experiments with the same sections of the config.
+    """
     dtype_name = str(_get(cfg, "dtype", "float64"))
     if dtype_name not in DTYPES:
         raise ValueError(f"dtype: unknown {dtype_name!r}; expected one of {sorted(DTYPES)}")
@@ -304,7 +379,8 @@ def build_experiment(cfg: Mapping, run_ids: list[int] | None = None) -> Experime
     if runs <= 0:
         raise ValueError(f"runs: expected >= 1, got {runs}")
     run_ids = list(range(runs)) if run_ids is None else list(run_ids)
-    world = build_world(cfg, dtype, device)
+    world_key = ("world", _get(cfg, "env", {}) or {}, dtype_name, device)
+    world = _memo(shared, world_key, lambda: build_world(cfg, dtype, device))
     mdp = world.mdp
 
     lcfg = _get(cfg, "learner", {}) or {}
@@ -331,21 +407,32 @@ def build_experiment(cfg: Mapping, run_ids: list[int] | None = None) -> Experime
             demos_per_task=int(icfg.get("demos_per_task", 0)), streams=streams,
         )
     else:
-        if getattr(world, "true_reward", None) is None:  # the paper's world: the true reward is linear in phi
-            target = make_target(
-                mdp, world.true_weights, expert=kind, scale=scale,
-                radius=radius, fit_lr=float(ecfg.get("fit_lr", 0.5)), fit_iters=int(ecfg.get("fit_iters", 3000)),
-            )
-        else:  # misspecified: lambda* is the best linear fit to the expert
+        def linear_target() -> TeachingTarget:
+            if getattr(world, "true_reward", None) is None:  # the paper's world: the true reward is linear in phi
+                return make_target(
+                    mdp, world.true_weights, expert=kind, scale=scale,
+                    radius=radius, fit_lr=float(ecfg.get("fit_lr", 0.5)), fit_iters=int(ecfg.get("fit_iters", 3000)),
+                )
+            # misspecified: lambda* is the best linear fit to the expert
             expert = expert_policy_for(mdp, world.true_reward, kind, scale)
             fit = {} if kind == "soft" else {"fit_lr": float(ecfg.get("fit_lr", 0.5)),
                                              "fit_iters": int(ecfg.get("fit_iters", 3000))}
-            target = linear_target_for_expert(mdp, expert, world.true_reward, radius=radius, **fit)
-        lam1 = initial_parameters(
-            world, target, init_tasks, runs=len(run_ids), lr=float(icfg.get("lr", 0.5)),
-            iters=int(icfg.get("iters", 300)), radius=radius, demos_per_task=int(icfg.get("demos_per_task", 0)),
-            streams=streams, method=str(icfg.get("method", "lbfgs")),
-        )
+            return linear_target_for_expert(mdp, expert, world.true_reward, radius=radius, **fit)
+
+        target_key = world_key + ("target", ecfg, radius)
+        target = _memo(shared, target_key, linear_target)
+        demos_per_task = int(icfg.get("demos_per_task", 0))
+
+        def first_params() -> Tensor:
+            return initial_parameters(
+                world, target, init_tasks, runs=len(run_ids), lr=float(icfg.get("lr", 0.5)),
+                iters=int(icfg.get("iters", 300)), radius=radius, demos_per_task=demos_per_task,
+                streams=streams, method=str(icfg.get("method", "lbfgs")),
+            )
+
+        # Sampled pre-training draws from the runs' streams: never shared, so the streams stay in step.
+        lam1 = (first_params() if demos_per_task > 0 else
+                _memo(shared, target_key + ("init", init_tasks, icfg, len(run_ids)), first_params).clone())
         learner = SequentialMCEIRL(mdp, lam1, eta=eta, schedule=schedule, radius=radius,
                                    eval_reward=target.true_reward)
     tcfg = dict(_get(cfg, "teacher", {}) or {})

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import torch
 
 from .evaluation import solve_forward
+from .fused import soft_evaluate
+from .fused import supports as supports_fused
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration
 
@@ -57,12 +59,20 @@ class PolicyStats:
 
 
 def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = None) -> PolicyStats:
-    """Soft VI on ``reward (R, S)``, then ``mu`` (and the value under ``eval_reward (S,)``) in one solve."""
-    policy = soft_value_iteration(mdp, reward).policy.detach()
+    """Soft VI on ``reward (R, S)``, then ``mu`` (and the value under ``eval_reward (S,)``) in one solve.
+
+    On a sparse MDP of bounded depth (the car world) both run as one fused pass
+    (:func:`torch_aitl.fused.soft_evaluate`); otherwise ``soft_value_iteration`` then ``solve_forward``.
+    The results are constants either way (no autograd graph).
+    """
     rhs = mdp.features_masked
     if eval_reward is not None:
-        rhs = torch.cat([rhs, (eval_reward * mdp.nonterminal).unsqueeze(-1)], dim=-1)
-    sol = solve_forward(mdp, policy, rhs)  # (R, S, d [+1])
+        rhs = torch.cat([rhs, (eval_reward * mdp.nonterminal).unsqueeze(-1)], dim=-1).detach()
+    if supports_fused(mdp) and isinstance(reward, Tensor) and reward.dtype == mdp.dtype and reward.device == mdp.device:
+        policy, sol = soft_evaluate(mdp, reward.detach(), rhs)
+    else:
+        policy = soft_value_iteration(mdp, reward).policy.detach()
+        sol = solve_forward(mdp, policy, rhs)  # (R, S, d [+1])
     d = mdp.num_features
     return PolicyStats(policy, sol[..., :d], sol[..., d] if eval_reward is not None else None)
 
@@ -218,16 +228,19 @@ def batch_groups(learners) -> list[list[int]]:
     return groups
 
 
-def refresh_together(learners, groups: list[list[int]] | None = None) -> None:
+def refresh_together(learners, groups: list[list[int]] | None = None) -> list[PolicyStats]:
     """:meth:`SequentialMCEIRL.refresh` for several learners, one :func:`policy_stats` per group.
 
     The runs of a group (see :func:`batch_groups`) are concatenated into one ``(sum R, S)``
     batch, so the soft VI and the feature-expectation solve pay their per-operation cost once,
-    not once per learner. The same numbers as refreshing each learner alone.
+    not once per learner. The same numbers as refreshing each learner alone. Returns each
+    group's concatenated :class:`PolicyStats` (the learners hold row slices of it).
     """
+    out = []
     for g in batch_groups(learners) if groups is None else groups:
         if len(g) == 1:
             learners[g[0]].refresh()
+            out.append(learners[g[0]].stats)
             continue
         first = learners[g[0]]
         rewards = torch.cat([learners[i].reward() for i in g])
@@ -238,6 +251,8 @@ def refresh_together(learners, groups: list[list[int]] | None = None) -> None:
             learners[i].stats = PolicyStats(stats.policy[lo:hi], stats.mu[lo:hi],
                                             None if stats.value is None else stats.value[lo:hi])
             lo = hi
+        out.append(stats)
+    return out
 
 
 def mce_log_likelihood(mdp: TabularMDP, lam: Tensor, mu_demo: Tensor, starts: Tensor, weights: Tensor) -> Tensor:

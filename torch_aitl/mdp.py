@@ -435,7 +435,8 @@ class Layers:
 
     * ``order (S,)``: sorted position -> state; ``inverse (S,)``: state -> sorted position.
     * ``bounds``: ``D + 2`` slice boundaries (python ints).
-    * ``succ[k]``: the successors of slice ``k`` in sorted positions, ``(A, K, n)`` flattened.
+    * ``succ[k]``: the successors of slice ``k`` in sorted positions, ``(A, K, n)`` flattened
+      (``k = 0``, the terminal states, included: their values are 0 but their ``Q`` is defined).
     * ``probs[k]``: their probabilities ``(A, K, n)``, or ``None`` when deterministic (K = 1);
       ``probs_all``: all of them, ``(A, K, S)`` in depth order (or ``None``).
     * ``shape``: ``(A, K)``.
@@ -473,8 +474,8 @@ class Layers:
         states = states[order].permute(1, 2, 0)  # (A, K, S), sorted
         probs = None if probs is None else probs[order].permute(1, 2, 0)
         nxt = inverse[states]  # successors in sorted positions
-        succ, prob = [None], [None]
-        for k in range(1, D + 1):
+        succ, prob = [], []
+        for k in range(D + 1):  # slice 0 (terminal states): only for the softmax of their Q
             lo, hi = bounds[k], bounds[k + 1]
             succ.append(nxt[..., lo:hi].reshape(-1))
             prob.append(None if probs is None else probs[..., lo:hi].contiguous())

@@ -93,7 +93,9 @@ def score_pool(mu_pi: Tensor, mu_pool: Tensor, lam_gap: Tensor, eta: float) -> T
         ``(R, K, M)`` objective values (lower is better).
     """
     diff = mu_pi.unsqueeze(-2) - mu_pool  # (R, K, M, d)
-    return eta**2 * (diff * diff).sum(-1) - 2 * eta * torch.einsum("rkmd,rd->rkm", diff, lam_gap)
+    # eta^2 ||diff||^2 - 2 eta <diff, gap> = <diff, eta^2 diff - 2 eta gap>: one product, one sum.
+    lin = torch.add(diff * eta**2, lam_gap[..., None, None, :], alpha=-2 * eta)
+    return (diff * lin).sum(-1)
 
 
 def synthetic_fit(grad: Tensor, lam_gap: Tensor, eta: float) -> tuple[Tensor, Tensor]:
