@@ -46,9 +46,9 @@ class _Workspace:
     """Buffers for batch size ``B`` and ``k`` right-hand-side columns, and their per-layer views.
 
     Depth order throughout (``Layers.order``), batch innermost: ``r, V (S, B)``,
-    ``Pi (A, S, B)``, ``X (S, k, B)``; per layer ``d`` with ``n`` states, contiguous chunks for
+    ``Pi (A, S, B)``, ``X (S, k, B)``; per layer ``d`` with ``n`` states, contiguous views for
     the gathered successor values ``(A K n, B)`` / rows ``(M n, k, B)``, ``Q (A, n, B)`` and the
-    row maxima and sums ``(n, B)``.
+    row maxima and sums ``(n, B)``, each role one buffer shared by all layers.
     """
 
     def __init__(self, L: Layers, B: int, k: int, dtype: torch.dtype, device: torch.device) -> None:
@@ -61,6 +61,18 @@ class _Workspace:
             t = torch.empty(*shape, dtype=dtype, device=device)
             self.nbytes += t.numel() * t.element_size()
             return t
+
+        # Per-layer temporaries share one buffer per role (sized for the widest layer): the
+        # layers run one after another, and a small workspace stays in cache.
+        n_max = max(L.bounds[d + 1] - L.bounds[d] for d in range(D + 1))
+        pools: dict[str, Tensor] = {}
+
+        def scratch(role, n, shape_of):
+            """A view ``shape_of(n)`` into the buffer of ``role``, sized ``shape_of(n_max)``."""
+            if role not in pools:
+                pools[role] = buf(math.prod(shape_of(n_max)))
+            shape = shape_of(n)
+            return pools[role][:math.prod(shape)].view(*shape)
 
         self.r, self.V, self.Pi, self.X, self.rs = buf(S, B), buf(S, B), buf(A, S, B), buf(S, k, B), buf(S, k)
         self.wp = buf(A, S, B)  # gamma * pi
@@ -77,19 +89,22 @@ class _Workspace:
         for d in range(D + 1):
             lo, hi = L.bounds[d], L.bounds[d + 1]
             n = hi - lo
-            gv = buf(A * K * n, B)
+            gv = scratch("gv", n, lambda m: (A * K * m, B))
             if K > 1:
-                gp, nx, probs = buf(A, K, n, B), buf(A, n, B), L.probs[d].unsqueeze(-1)
+                gp, nx = scratch("gp", n, lambda m: (A, K, m, B)), scratch("nx", n, lambda m: (A, m, B))
+                probs = L.probs[d].unsqueeze(-1)
             else:
                 gp, nx, probs = None, gv.view(A, n, B), None
-            self.vi.append((L.succ[d], gv, gp, probs, nx, self.r[lo:hi], buf(A, n, B), buf(n, B), buf(n, B),
+            self.vi.append((L.succ[d], gv, gp, probs, nx, self.r[lo:hi], scratch("Q", n, lambda m: (A, m, B)),
+                            scratch("max", n, lambda m: (m, B)), scratch("sum", n, lambda m: (m, B)),
                             self.Pi[:, lo:hi], self.V[lo:hi]))
             if d == 0:  # terminal states are never evaluated
                 continue
-            gx = buf(self.width * n, k, B)
+            gx = scratch("gx", n, lambda m: (self.width * m, k, B))
             gxv, wd = gx.view(self.width, n, k, B), w[:, lo:hi]
             chain = None if wide else (gxv.unbind(0), wd.unbind(0))
-            full = (gxv, wd, buf(self.width, n, k, B), buf(n, k, B)) if wide else None
+            full = ((gxv, wd, scratch("prod", n, lambda m: (self.width, m, k, B)), scratch("tot", n, lambda m: (m, k, B)))
+                    if wide else None)
             self.fw.append((usucc[d], gx, chain, full, self.rs[lo:hi].unsqueeze(-1), self.X[lo:hi]))
         self.terminal = slice(L.bounds[0], L.bounds[1])
 
