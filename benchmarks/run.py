@@ -214,22 +214,23 @@ def _bytes_per_sweep(S: int, A: int, K: int, d: int, dense: bool) -> tuple[int, 
 def bench_scale(quick: bool, repeats: int, bandwidth: float, bw_bytes: int) -> Table:
     from torch_aitl import feature_expectations, soft_value_iteration
     from torch_aitl.envs import make_car_world
+    from torch_aitl.fused import soft_evaluate
 
     sizes = (1, 6) if quick else (6, 62, 625, 6250)
     dense_max = 10_000
     tab = Table(
         "2. Soft VI + feature expectations on the car world (one reward, float64)",
         ["S", "form", "soft VI", "feature exp.", "full solve", "sweeps (VI + mu)", "model bytes", "achieved",
-         "of bandwidth", "repeats"],
+         "of bandwidth", "fused pass", "repeats"],
     )
-    agree = []
+    agree, agree_fused = [], []
     for lpt in sizes:
         results = {}
         for sparse in (True, False):
             S = 8 * lpt * 20 + 1
             if not sparse and S > dense_max:
                 tab.rows.append([f"{S:,}", "dense", "—", "—", "—", "—", f"T alone: {fmt_bytes(24 * S * S)}", "—",
-                                 "—", "—"])
+                                 "—", "—", "—"])
                 continue
             world = make_car_world(lanes_per_task=lpt, sparse=sparse)
             mdp = world.mdp
@@ -246,9 +247,14 @@ def bench_scale(quick: bool, repeats: int, bandwidth: float, bw_bytes: int) -> T
             n_vi, n_mu = (2, 1) if sparse else (D + 1, D)
             moved = n_vi * bvi + n_mu * bmu
             achieved = moved / (t_vi + t_mu)
+            fused = "—"
+            if sparse:  # the same policy and mu in one pass (torch_aitl.fused); check it agrees
+                t_fused, (pi_f, mu_f) = timed(lambda: soft_evaluate(mdp, r, mdp.features_masked), reps)
+                agree_fused.append(max(float((pi_f - res.policy).abs().max()), float((mu_f - mu).abs().max())))
+                fused = fmt_s(t_fused)
             tab.rows.append([f"{S:,}", f"sparse (K={K})" if sparse else "dense", fmt_s(t_vi), fmt_s(t_mu),
                              f"**{fmt_s(t_vi + t_mu)}**" if S > 900_000 else fmt_s(t_vi + t_mu), f"{n_vi} + {n_mu}",
-                             fmt_bytes(moved), f"{achieved / 1e9:.2f} GB/s", f"{achieved / bandwidth:.0%}", reps])
+                             fmt_bytes(moved), f"{achieved / 1e9:.2f} GB/s", f"{achieved / bandwidth:.0%}", fused, reps])
             results[sparse] = (res.V, mu)
         if len(results) == 2:
             agree.append(max(float((results[True][0] - results[False][0]).abs().max()),
@@ -265,6 +271,9 @@ def bench_scale(quick: bool, repeats: int, bandwidth: float, bw_bytes: int) -> T
         "one full backup for Q and the policy. The structure analysis (depth, layers) runs once per MDP and is "
         "not timed.",
         "Dense vs sparse agree to " + (f"{max(agree):.1e}" if agree else "n/a") + " (max |dV|, |dmu|).",
+        "Fused pass: `fused.soft_evaluate(mdp, r, phi)`, the policy and mu of the two columns before it in one "
+        "layered pass (what the learner's refresh uses); it agrees with them to "
+        + (f"{max(agree_fused):.1e}" if agree_fused else "n/a") + " (max |dpi|, |dmu|).",
     ]
     return tab
 
