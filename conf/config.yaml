@@ -10,7 +10,7 @@ defaults:
 steps: 300            # demonstrations per run (T)
 runs: 30              # independent runs, one batch dimension
 seed: 0               # seeds every run's stream (run r: SeedSequence(seed, spawn_key=(r,)))
-init_tasks: [0, 1, 2, 3]   # the learner's initial skills: batch MCE-IRL on these tasks' start states
+init_tasks: [0, 1, 2, 3]   # the learner's initial skills: batch MCE-IRL on these tasks' start states (every lane)
 device: cpu
 dtype: float64
 threads: 1            # torch intra-op threads: 1 is fastest at the paper's size (README, Performance)

@@ -135,6 +135,10 @@ def test_bad_inputs_name_what_was_wrong():
         fused.soft_evaluate(mdp, torch.zeros(2, S + 1), mdp.features_masked)
     with pytest.raises(ValueError, match=r"rhs: expected shape \(S, k\)"):
         fused.soft_evaluate(mdp, torch.zeros(2, S), torch.zeros(2, S, 3))
+    with pytest.raises(ValueError, match=r"reward: expected the MDP's dtype"):
+        fused.soft_evaluate(mdp, torch.zeros(2, S, dtype=torch.float32), mdp.features_masked)
+    with pytest.raises(ValueError, match=r"rhs: expected the MDP's dtype"):
+        fused.soft_evaluate(mdp, torch.zeros(2, S), mdp.features_masked.float())
     with pytest.raises(TypeError, match="floating"):
         fused.soft_evaluate(mdp, torch.zeros(2, S, dtype=torch.long), mdp.features_masked)
     dense = make_car_world(sparse=False).mdp

@@ -326,6 +326,32 @@ def test_lanes_per_task_draws_objects_with_the_spec_frequencies():
         assert abs((lay[1:, task] == car).sum() / n - p) < 4 * math.sqrt(p * (1 - p) / n)  # 4 sigma
 
 
+def test_with_several_lanes_per_task_the_experiment_uses_every_lane_of_a_task():
+    from torch_aitl.experiment import build_experiment
+    from torch_aitl.learners import batch_mce_irl_lbfgs, project_ball
+
+    world = make_car_world(lanes_per_task=3)
+    starts = world.task_starts([0, 5])
+    assert starts.tolist() == [world.task_lanes(0).tolist(), world.task_lanes(5).tolist()]
+    with pytest.raises(ValueError, match=r"unknown task index 8; expected 0\.\.7"):
+        world.task_starts([8])
+    cfg = dict(_cfg("assistive", steps=1, runs=2), env={"lanes_per_task": 2}, init_tasks=[0, 1])
+    exp = build_experiment(cfg)
+    w, tgt = exp.world, exp.target
+    init = w.task_starts([0, 1]).reshape(-1)  # 4 start cells: both lanes of T0 and T1
+    lam1 = project_ball(batch_mce_irl_lbfgs(w.mdp, tgt.mu_expert[init], init), exp.learner.radius)
+    torch.testing.assert_close(exp.learner.params, lam1.expand(2, -1), rtol=0, atol=1e-10)
+    exp.step()
+    got = exp.metrics()
+    mu = exp.learner.stats.mu
+    lanes4, lanes7 = w.task_lanes(4), w.task_lanes(7)
+    want = (mu[:, lanes4] - tgt.mu_star[lanes4]).norm(dim=-1).mean(-1)
+    torch.testing.assert_close(got["mu_dist_T4"], want, rtol=0, atol=1e-14)
+    hov = w.feature_names.index("HOV")
+    torch.testing.assert_close(got["mu_gap_HOV"], (mu[:, lanes7, hov] - tgt.mu_star[lanes7, hov]).abs().mean(-1),
+                               rtol=0, atol=1e-14)
+
+
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True])
 def test_lanes_per_task_must_be_a_positive_integer(bad):
     with pytest.raises(ValueError, match="lanes_per_task"):

@@ -109,17 +109,17 @@ class Experiment:
         names and one ``(B, C)`` table, in as few tensor operations as possible (:func:`run_batched`
         evaluates it for several experiments at once)."""
         tgt, probes = self.target, self.probes
-        if self._probe_index is None:
-            starts, names = self.world.start_states, self.world.feature_names
-            mu_states = starts[list(probes.mu_tasks)]
-            gap_states = starts[list(probes.feature_gaps.values())]
-            gap_feats = torch.tensor([names.index(f) for f in probes.feature_gaps], device=starts.device)
+        if self._probe_index is None:  # a task's probe: the mean over its lanes (one in the paper's world)
+            world, names = self.world, self.world.feature_names
+            mu_states = world.task_starts(probes.mu_tasks)  # (P, n)
+            gap_states = world.task_starts(list(probes.feature_gaps.values()))  # (F, n)
+            gap_feats = torch.tensor([names.index(f) for f in probes.feature_gaps], device=gap_states.device)[:, None]
             self._probe_index = (mu_states, tgt.mu_star[mu_states], gap_states, gap_feats,
                                  tgt.mu_star[gap_states, gap_feats], tgt.expert_value @ self.world.mdp.initial)
         mu_states, mu_ref, gap_states, gap_feats, gap_ref, expert_v0 = self._probe_index
         cols = [(lam - tgt.lam_star).norm(dim=-1, keepdim=True),
-                (st.mu[:, mu_states] - mu_ref).norm(dim=-1),  # (B, P)
-                (st.mu[:, gap_states, gap_feats] - gap_ref).abs(),  # (B, F)
+                (st.mu[:, mu_states] - mu_ref).norm(dim=-1).mean(-1),  # (B, P)
+                (st.mu[:, gap_states, gap_feats] - gap_ref).abs().mean(-1),  # (B, F)
                 (expert_v0 - st.value @ self.world.mdp.initial).unsqueeze(-1)]
         names = (["lambda_dist"] + [f"mu_dist_T{k}" for k in probes.mu_tasks]
                  + [f"mu_gap_{f}" for f in probes.feature_gaps] + ["value_gap"])
@@ -295,8 +295,9 @@ def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, r
                        method: str = "lbfgs") -> torch.Tensor:
     """``lambda_1 (R, d)``: batch MCE-IRL from 0 on the start states of ``init_tasks`` (NOTES.md, note 4).
 
+    The start states are those of every lane of the tasks (one per task in the paper's world).
     ``demos_per_task = 0`` fits the expert's exact feature expectations there (same for every run);
-    ``> 0`` fits that many sampled expert demonstrations per task, drawn from each run's stream.
+    ``> 0`` fits that many sampled expert demonstrations per lane, drawn from each run's stream.
     ``method="lbfgs"`` fits to convergence (the learner fully has those skills), then projects onto
     Omega; ``"gradient"`` runs ``iters`` projected gradient steps of size ``lr`` (a partial fit).
     """
@@ -310,7 +311,7 @@ def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, r
             raise ValueError(f"init_tasks: unknown task index {k}; expected 0..{world.num_tasks - 1}")
     if not tasks:
         return torch.zeros(runs, d, dtype=mdp.dtype, device=mdp.device)
-    starts = world.start_states[tasks]
+    starts = world.task_starts(tasks).reshape(-1)  # every lane of each task (lanes_per_task > 1)
 
     def fit(mu: torch.Tensor) -> torch.Tensor:  # (K, d) or (R, K, d) -> (d,) or (R, d)
         if method == "gradient":
@@ -324,10 +325,10 @@ def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, r
     if streams is None:
         raise ValueError("initial_parameters: sampled pre-training needs run streams")
     H = world.horizon
-    u = streams.uniform(len(tasks) * demos_per_task, H, 2)  # (R, K*N, H, 2)
+    u = streams.uniform(len(starts) * demos_per_task, H, 2)  # (R, K*N, H, 2)
     rep = starts.repeat_interleave(demos_per_task).repeat(runs)
     demos = sample_trajectories(mdp, target.expert_policy, rep, horizon=H, uniforms=u.reshape(-1, H, 2))
-    mu = discounted_feature_counts(mdp, demos).reshape(runs, len(tasks), demos_per_task, d).mean(2)
+    mu = discounted_feature_counts(mdp, demos).reshape(runs, len(starts), demos_per_task, d).mean(2)
     return fit(mu)
 
 
@@ -401,9 +402,14 @@ def build_experiment(cfg: Mapping, run_ids: list[int] | None = None, *, shared: 
         if kind != "soft":  # the likelihood of a deterministic expert grows without bound with the reward's scale
             raise ValueError(f"expert.kind={kind!r}: a reward network needs expert.kind=soft (a hard expert has no "
                              "finite MCE-IRL optimum; the linear learner bounds it by Omega)")
+        tasks = [int(k) for k in init_tasks]
+        for k in tasks:
+            if not 0 <= k < world.num_tasks:
+                raise ValueError(f"init_tasks: unknown task index {k}; expected 0..{world.num_tasks - 1}")
+        init_starts = world.task_starts(tasks).reshape(-1)  # every lane of each task
         target, learner = build_neural_learner(
-            rcfg, mdp, expert_policy_for(mdp, world.reward(), kind, scale), world.reward(), world.start_states,
-            init_tasks, runs=len(run_ids), horizon=world.horizon, schedule=schedule,
+            rcfg, mdp, expert_policy_for(mdp, world.reward(), kind, scale), world.reward(), init_starts,
+            range(len(init_starts)), runs=len(run_ids), horizon=world.horizon, schedule=schedule,
             demos_per_task=int(icfg.get("demos_per_task", 0)), streams=streams,
         )
     else:

@@ -146,6 +146,10 @@ def soft_evaluate(mdp: TabularMDP, reward: Tensor, rhs: Tensor) -> tuple[Tensor,
         raise ValueError(f"reward: expected shape (..., S) = (..., {S}), got {tuple(reward.shape)}")
     if rhs.dim() != 2 or rhs.shape[0] != S:
         raise ValueError(f"rhs: expected shape (S, k) = ({S}, k), got {tuple(rhs.shape)}")
+    for name, t in (("reward", reward), ("rhs", rhs)):
+        if t.dtype != mdp.dtype or t.device != mdp.device:
+            raise ValueError(f"{name}: expected the MDP's dtype and device ({mdp.dtype}, {mdp.device}), "
+                             f"got ({t.dtype}, {t.device})")
     # One reduction instead of an elementwise test: a NaN or inf anywhere makes the sum non-finite
     # (the exact test then only runs to tell an overflowing sum of finite values apart).
     if not math.isfinite(float(reward.sum())) and not bool(torch.isfinite(reward).all()):

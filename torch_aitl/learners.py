@@ -67,7 +67,7 @@ def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = N
     """
     rhs = mdp.features_masked
     if eval_reward is not None:
-        rhs = torch.cat([rhs, (eval_reward * mdp.nonterminal).unsqueeze(-1)], dim=-1).detach()
+        rhs = torch.cat([rhs, (eval_reward * mdp.nonterminal).unsqueeze(-1).to(rhs.dtype)], dim=-1).detach()
     if supports_fused(mdp) and isinstance(reward, Tensor) and reward.dtype == mdp.dtype and reward.device == mdp.device:
         policy, sol = soft_evaluate(mdp, reward.detach(), rhs)
     else:

@@ -213,6 +213,16 @@ class CarWorld:
         """``(lanes_per_task,)`` start states of every lane of ``task``."""
         return self.start_states[task :: self.num_tasks]
 
+    def task_starts(self, tasks) -> Tensor:
+        """``(len(tasks), lanes_per_task)`` start states of every lane of each of ``tasks``."""
+        tasks = [int(k) for k in tasks]
+        for k in tasks:
+            if not 0 <= k < self.num_tasks:
+                raise ValueError(f"unknown task index {k}; expected 0..{self.num_tasks - 1}")
+        idx = torch.tensor(tasks, dtype=torch.long, device=self.start_states.device)
+        lanes = torch.arange(self.lanes_per_task, device=self.start_states.device) * self.num_tasks
+        return self.start_states[(idx[:, None] + lanes).reshape(-1)].reshape(len(tasks), self.lanes_per_task)
+
     @property
     def rows(self) -> int:
         return int(self.layout.shape[1])
