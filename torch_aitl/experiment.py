@@ -290,6 +290,14 @@ def build_world(cfg: Mapping, dtype: torch.dtype, device: str) -> CarWorld:
 INIT_METHODS = ("lbfgs", "gradient")
 
 
+def init_starts(world: CarWorld, init_tasks) -> Tensor:
+    """``(len(init_tasks) * lanes_per_task,)`` the start states of every lane of the initial tasks."""
+    try:
+        return world.task_starts(init_tasks).reshape(-1)
+    except ValueError as err:
+        raise ValueError(f"init_tasks: {err}") from None
+
+
 def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, runs: int, lr: float, iters: int,
                        radius: float, demos_per_task: int = 0, streams: RunStreams | None = None,
                        method: str = "lbfgs") -> torch.Tensor:
@@ -305,13 +313,9 @@ def initial_parameters(world: CarWorld, target: TeachingTarget, init_tasks, *, r
         raise ValueError(f"learner.init.method: unknown {method!r}; expected one of {INIT_METHODS}")
     mdp = world.mdp
     d = mdp.num_features
-    tasks = [int(k) for k in init_tasks]
-    for k in tasks:
-        if not 0 <= k < world.num_tasks:
-            raise ValueError(f"init_tasks: unknown task index {k}; expected 0..{world.num_tasks - 1}")
-    if not tasks:
+    starts = init_starts(world, init_tasks)
+    if not len(starts):
         return torch.zeros(runs, d, dtype=mdp.dtype, device=mdp.device)
-    starts = world.task_starts(tasks).reshape(-1)  # every lane of each task (lanes_per_task > 1)
 
     def fit(mu: torch.Tensor) -> torch.Tensor:  # (K, d) or (R, K, d) -> (d,) or (R, d)
         if method == "gradient":
@@ -402,14 +406,10 @@ def build_experiment(cfg: Mapping, run_ids: list[int] | None = None, *, shared: 
         if kind != "soft":  # the likelihood of a deterministic expert grows without bound with the reward's scale
             raise ValueError(f"expert.kind={kind!r}: a reward network needs expert.kind=soft (a hard expert has no "
                              "finite MCE-IRL optimum; the linear learner bounds it by Omega)")
-        tasks = [int(k) for k in init_tasks]
-        for k in tasks:
-            if not 0 <= k < world.num_tasks:
-                raise ValueError(f"init_tasks: unknown task index {k}; expected 0..{world.num_tasks - 1}")
-        init_starts = world.task_starts(tasks).reshape(-1)  # every lane of each task
+        starts = init_starts(world, init_tasks)  # every lane of each task: pretrain's "tasks" are these starts
         target, learner = build_neural_learner(
-            rcfg, mdp, expert_policy_for(mdp, world.reward(), kind, scale), world.reward(), init_starts,
-            range(len(init_starts)), runs=len(run_ids), horizon=world.horizon, schedule=schedule,
+            rcfg, mdp, expert_policy_for(mdp, world.reward(), kind, scale), world.reward(), starts,
+            range(len(starts)), runs=len(run_ids), horizon=world.horizon, schedule=schedule,
             demos_per_task=int(icfg.get("demos_per_task", 0)), streams=streams,
         )
     else:

@@ -172,6 +172,8 @@ def soft_evaluate(mdp: TabularMDP, reward: Tensor, rhs: Tensor) -> tuple[Tensor,
         torch.div(Q, sm, out=pi)
         torch.log(sm, out=V).add_(mx)
     # Terminal states: their values stay 0; their (unused) policy is the softmax of their Q.
+    # (The backup is written out again rather than shared with the loop through a helper: the
+    # call cost 3-5 % of the whole batched experiment in three A/B runs.)
     succ, gv, gp, probs, nx, r, Q, mx, sm, pi, _ = ws.vi[0]
     torch.index_select(ws.V, 0, succ, out=gv)
     if gp is not None:
