@@ -24,6 +24,7 @@ from .learners import (
     project_ball,
     refresh_together,
 )
+from .mdp import Tensor
 from .neural import build_neural_learner, demo_occupancies, expert_policy_for, linear_target_for_expert, make_neural_teacher
 from .targets import TeachingTarget, make_target
 from .teachers import RunStreams, Teacher, TeachingContext, make_teacher
