@@ -356,3 +356,37 @@ def test_newton_nonconvergence_names_the_residual():
         soft_value_iteration(mdp, r, method="pi")
     with pytest.raises(ValueError, match="method: expected one of"):
         soft_value_iteration(mdp, r, linear_method="lu")
+
+
+@pytest.mark.parametrize("method", ["newton", "vi"])
+@pytest.mark.parametrize("grad", ["implicit", "unroll"])
+def test_init_from_a_nearby_solution_reaches_the_same_fixed_point_in_fewer_backups(method, grad):
+    from torch_aitl.envs.gridworld import make_gridworld
+
+    mdp = make_gridworld(6, gamma=0.99, seed=3).mdp
+    g = torch.Generator().manual_seed(44)
+    lam = torch.randn(2, mdp.num_features, generator=g, dtype=mdp.dtype)
+    nearby = soft_value_iteration(mdp, lam @ mdp.features_masked.T, method=method)
+    lam2 = (lam + 1e-3 * torch.randn(lam.shape, generator=g, dtype=mdp.dtype)).requires_grad_()
+    cold = soft_value_iteration(mdp, lam2 @ mdp.features_masked.T, method=method, grad=grad)
+    warm = soft_value_iteration(mdp, lam2 @ mdp.features_masked.T, method=method, grad=grad, init=nearby.V)
+    if grad == "unroll" and method == "vi":  # the unrolled derivative still starts from 0 and must converge
+        assert warm.iterations <= cold.iterations
+    else:
+        assert warm.iterations < cold.iterations
+    torch.testing.assert_close(warm.V, cold.V, rtol=0, atol=1e-9 * float(cold.V.abs().max()))
+    # The start is a constant: the gradient is the fixed point's, as without it.
+    (g_cold,) = torch.autograd.grad(cold.V.sum(), lam2)
+    (g_warm,) = torch.autograd.grad(warm.V.sum(), lam2)
+    torch.testing.assert_close(g_warm, g_cold, rtol=1e-7, atol=1e-7)
+
+
+def test_init_bad_values_are_named():
+    mdp = random_mdp(S=6, gamma=0.99, seed=45)
+    r = torch.randn(6, generator=torch.Generator().manual_seed(46))
+    with pytest.raises(ValueError, match=r"init: expected shape \(6,\)"):
+        soft_value_iteration(mdp, r, init=torch.zeros(5))
+    with pytest.raises(ValueError, match="init: expected finite values"):
+        soft_value_iteration(mdp, r, init=torch.full((6,), float("nan")))
+    with pytest.raises(TypeError, match="init: expected a tensor"):
+        soft_value_iteration(mdp, r, init=[0.0] * 6)

@@ -114,7 +114,7 @@ INNER_MAX_ITER = 3000
 
 def _fixed_point(
     mdp: TabularMDP, r_sa: Tensor, tol: float, max_iter: int, on_nonconvergence: str, *, unroll: bool = False,
-    method: str = "auto", linear_method: str = "auto",
+    method: str = "auto", linear_method: str = "auto", init: Tensor | None = None,
 ) -> tuple[Tensor, int]:
     # Differentiable when called with grad enabled (grad="unroll"); the stopping test is not.
     # Unrolled, the gradient is that of the last iterate, and V converging does not mean its
@@ -126,8 +126,9 @@ def _fixed_point(
         # Bounded depth: `depth` backups from 0 are exact, values and (unrolled) derivatives alike.
         return _exact_soft_values(mdp, r_sa, depth), depth
     if method != "vi":
-        return _soft_policy_iteration(mdp, r_sa, tol, max_iter, on_nonconvergence, linear_method, unroll=unroll)
-    V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
+        return _soft_policy_iteration(mdp, r_sa, tol, max_iter, on_nonconvergence, linear_method, unroll=unroll,
+                                      init=init)
+    V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device) if init is None else init
     D = torch.zeros_like(V) if unroll else None
     for it in range(1, max_iter + 1):
         Q, V_new = soft_bellman_backup(mdp, r_sa, V)
@@ -152,9 +153,11 @@ def _fixed_point(
 
 def _soft_policy_iteration(
     mdp: TabularMDP, r_sa: Tensor, tol: float, max_iter: int, on_nonconvergence: str, linear_method: str,
-    *, unroll: bool = False,
+    *, unroll: bool = False, init: Tensor | None = None,
 ) -> tuple[Tensor, int]:
     """Newton's method on ``B(V) = V`` (soft policy iteration): ``V (..., S)`` and the backups run.
+
+    Starts from ``init (..., S)`` if given, else from :data:`WARM_SWEEPS` value-iteration sweeps from 0.
 
     Stops when ``max |B(V) - V| <= tol * max(1, max |V|)`` (one host synchronisation per Newton
     step, none inside the linear solves' cycles). Differentiable when grad is enabled (``unroll``):
@@ -165,9 +168,12 @@ def _soft_policy_iteration(
     linear = choose_method(mdp, linear_method)
     if linear == "iterative":  # a Neumann series inside Newton would be value iteration again
         linear = "gmres"
-    V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
     backups = 0
-    for _ in range(min(WARM_SWEEPS, max_iter)):
+    if init is not None:
+        V = init
+    else:
+        V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
+    for _ in range(0 if init is not None else min(WARM_SWEEPS, max_iter)):
         _, V = soft_bellman_backup(mdp, r_sa, V)
         backups += 1
     res = float("inf")
@@ -270,10 +276,10 @@ class _ImplicitSoftVI(torch.autograd.Function):
     """``V*(r)`` with the implicit-function-theorem backward (adjoint solve at the fixed point)."""
 
     @staticmethod
-    def forward(ctx, r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method, method, linear_method):
+    def forward(ctx, r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method, method, linear_method, init):
         with torch.no_grad():
             V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
-                                    linear_method=linear_method)
+                                    linear_method=linear_method, init=init)
         ctx.mdp, ctx.tol, ctx.method = mdp, tol, adjoint_method
         ctx.save_for_backward(r_sa, V)
         ctx.iters = iters
@@ -289,7 +295,22 @@ class _ImplicitSoftVI(torch.autograd.Function):
         tol = max(ctx.tol, krylov_tol(V.dtype)) if choose_method(mdp, ctx.method) == "gmres" else ctx.tol
         u = solve_transposed(mdp, policy, grad_V * mdp.nonterminal, method=ctx.method, tol=tol)
         grad_r = policy * (u * mdp.nonterminal).unsqueeze(-1)
-        return grad_r, None, None, None, None, None, None, None
+        return grad_r, None, None, None, None, None, None, None, None
+
+
+def _check_init(init: Tensor | None, r_sa: Tensor) -> Tensor | None:
+    """``init`` as a constant of ``V``'s shape, dtype and device, or a clear error."""
+    if init is None:
+        return None
+    if not isinstance(init, Tensor):
+        raise TypeError(f"init: expected a tensor of shape {tuple(r_sa.shape[:-1])} (a value guess), got {type(init).__name__}")
+    if tuple(init.shape) != tuple(r_sa.shape[:-1]):
+        raise ValueError(f"init: expected shape {tuple(r_sa.shape[:-1])} (the reward's without the action axis), "
+                         f"got {tuple(init.shape)}")
+    init = init.detach().to(dtype=r_sa.dtype, device=r_sa.device)
+    if not bool(torch.isfinite(init).all()):
+        raise ValueError("init: expected finite values, got NaN or inf")
+    return init
 
 
 def soft_value_iteration(
@@ -305,6 +326,7 @@ def soft_value_iteration(
     horizon: int | None = None,
     method: str = "auto",
     linear_method: str = "auto",
+    init: Tensor | None = None,
 ) -> SoftVIResult:
     """Soft value iteration for one or many rewards at once.
 
@@ -333,6 +355,12 @@ def soft_value_iteration(
         method: on an MDP with cycles, ``"newton"`` (soft policy iteration) or ``"vi"`` (plain
             soft value iteration); ``"auto"`` is ``"newton"``. Bounded depth is always exact.
         linear_method: the linear solver of the Newton steps (as ``adjoint_method``).
+        init: a starting guess ``V0`` of shape ``V``'s (``reward``'s without the action axis),
+            e.g. the solution for a nearby reward: Newton then starts from it (no warm-up sweeps)
+            and typically needs one or two steps. It changes where the iteration starts, not the
+            fixed point it stops at (within ``tol``), nor the gradients (``grad="unroll"`` with
+            ``method="vi"`` still runs until the derivative, which starts from 0, has converged).
+            Unused where the solution is exact (bounded depth, ``horizon``).
 
     On an MDP of bounded :attr:`~torch_aitl.mdp.TabularMDP.depth` ``D`` (every trajectory reaches
     a terminal state within ``D`` steps, as in the car world) the fixed point is reached exactly
@@ -359,17 +387,18 @@ def soft_value_iteration(
             raise ValueError(f"horizon: expected a positive number of steps (or None for infinite), got {horizon!r}")
         return _finite_horizon(mdp, r_sa, int(horizon))
     tol = default_tol(r_sa.dtype) if tol is None else float(tol)
+    init = _check_init(init, r_sa)
     if not (torch.is_grad_enabled() and r_sa.requires_grad):  # nothing to differentiate
         with torch.no_grad():
             V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
-                                    linear_method=linear_method)
+                                    linear_method=linear_method, init=init)
     elif grad == "implicit":
         V, iters = _ImplicitSoftVI.apply(r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method, method,
-                                         linear_method)
+                                         linear_method, init)
         iters = int(iters)
     else:
         V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, unroll=True, method=method,
-                                linear_method=linear_method)
+                                linear_method=linear_method, init=init)
     Q, log_policy = _outputs(mdp, r_sa, V)
     return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=iters)
 
