@@ -28,5 +28,37 @@ def main(cfg: DictConfig) -> dict:
     return run_jobs([spec], started=STARTED)[0]
 
 
+def _exit_now(code) -> None:
+    """End the process as ``sys.exit(code)`` would, without the interpreter's teardown.
+
+    Everything a normal exit does for the outputs happens first: other threads are joined, the
+    ``atexit`` handlers run (logging's flush and close among them), the standard streams are
+    flushed. What is skipped is freeing every module and object one by one, which after
+    ``import torch`` takes about half a second and writes nothing.
+    """
+    import atexit
+    import os
+    import sys
+    import threading
+
+    if code is not None and not isinstance(code, int):  # sys.exit("message"): printed, status 1
+        print(code, file=sys.stderr)
+        code = 1
+    for thread in threading.enumerate():  # what the interpreter would wait for
+        if thread is not threading.current_thread() and not thread.daemon:
+            thread.join()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001 - a closed pipe: nothing more to write
+            pass
+    os._exit(code or 0)
+
+
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except SystemExit as exit_:  # Hydra's errors and run_jobs' statuses (docs/runs.md)
+        _exit_now(exit_.code)
+    _exit_now(0)
