@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from .rundir import RunDirLocked, lock_run_dir, write_job_config
 
-__all__ = ["BATCHABLE", "JobSpec", "run_jobs", "batch_key", "launch"]
+__all__ = ["BATCHABLE", "JobSpec", "run_jobs", "batch_key", "compose_once", "launch"]
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +146,36 @@ def _groups(keys: Sequence[str | None]) -> list[list[int]]:
     return list(groups.values())
 
 
+def compose_once(config_loader) -> None:
+    """Let ``config_loader`` compose each sweep job's config once where Hydra composes it twice.
+
+    Hydra's sweeper composes every job of a batch to check that it can
+    (``Sweeper.validate_batch_is_legal``), then the launcher composes the same jobs again, at
+    about 0.1 s a job. After this, the first ``load_sweep_config(master, overrides)`` keeps a copy
+    of what it composed and the next call with the same master config and overrides takes that
+    copy (once), with the master config's resolver cache copied into it again, as a fresh compose
+    would. A config is a function of the files, the master config and the overrides, none of
+    which changes in between.
+    """
+    if getattr(config_loader, "_aitl_compose_once", False):
+        return
+    compose = config_loader.load_sweep_config
+    kept: dict[tuple[int, tuple[str, ...]], DictConfig] = {}
+
+    def load_sweep_config(master_config: DictConfig, sweep_overrides: list[str]) -> DictConfig:
+        key = (id(master_config), tuple(sweep_overrides))
+        cfg = kept.pop(key, None)
+        if cfg is not None:
+            OmegaConf.copy_cache(from_config=master_config, to_config=cfg)
+            return cfg
+        cfg = compose(master_config, sweep_overrides)
+        kept[key] = copy.deepcopy(cfg)  # the caller may change its own
+        return cfg
+
+    config_loader.load_sweep_config = load_sweep_config
+    config_loader._aitl_compose_once = True
+
+
 def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> list:
     """The ``batched`` launcher's ``launch``: Hydra's jobs, batched where they can be."""
     from hydra.core.hydra_config import HydraConfig
@@ -173,16 +203,18 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
             del task["hydra"]
         return task
 
-    def key_of(sweep_cfg: DictConfig) -> str | None:
-        if sweep_cfg.hydra.job.get("chdir"):
-            return None  # jobs that change into their own directory cannot share a process's cwd
-        return batch_key(task_cfg_of(sweep_cfg))
+    task_cfgs = [task_cfg_of(c) for c in sweep_cfgs]  # one copy each: the key, the memory check, the job
 
-    groups = _groups([key_of(c) for c in sweep_cfgs])
+    def key_of(i: int) -> str | None:
+        if sweep_cfgs[i].hydra.job.get("chdir"):
+            return None  # jobs that change into their own directory cannot share a process's cwd
+        return batch_key(task_cfgs[i])
+
+    groups = _groups([key_of(i) for i in range(len(sweep_cfgs))])
     started = getattr(task_function, "__globals__", {}).get("STARTED")
     returns: list = [None] * len(sweep_cfgs)
     for group in groups:
-        tasks = [task_cfg_of(sweep_cfgs[i]) for i in group]
+        tasks = [task_cfgs[i] for i in group]
         if len(group) > 1 and not _fits(tasks):
             group_runs = [[i] for i in group]
         else:
@@ -205,7 +237,7 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
                     cfg.hydra.runtime.output_dir = os.path.abspath(out_dir)
                 HydraConfig.instance().set_config(cfg)
                 ret = JobReturn()
-                ret.cfg = task_cfg_of(cfg)
+                ret.cfg = task_cfgs[i]  # the task config has no hydra node: the output_dir set above is not in it
                 ret.hydra_cfg = copy.deepcopy(HydraConfig.instance().cfg)
                 ret.overrides = list(OmegaConf.to_container(cfg.hydra.overrides.task))
                 ret.working_dir = os.getcwd()

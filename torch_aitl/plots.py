@@ -11,17 +11,19 @@ half a second or more, then overlaps the teaching loop instead of following it).
 from __future__ import annotations
 
 import io
+import os
 import pickle
+import select
 import sys
 import traceback
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.backends.backend_agg import FigureCanvasAgg, RendererAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import NullLocator
 
-__all__ = ["convergence_figure", "curriculum_figure", "png_bytes", "close", "draw", "serve"]
+__all__ = ["convergence_figure", "curriculum_figure", "png_bytes", "close", "draw", "draw_all", "warm_up", "serve"]
 
 Table = Mapping[str, np.ndarray]
 
@@ -96,10 +98,37 @@ def curriculum_figure(task_tables: Mapping[str, np.ndarray], num_tasks: int = 8)
     return fig
 
 
+_RENDERERS: dict[tuple[int, int, float], RendererAgg] = {}
+
+
+class _Canvas(FigureCanvasAgg):
+    """An Agg canvas whose renderer is shared by every figure of the same pixel size drawn here.
+
+    matplotlib caches text metrics and parsed mathtext (titles, the log axes' ``10^k`` tick
+    labels) per renderer, and a new canvas makes a new renderer: shared, the second figure of a
+    size finds those caches filled (the figure process fills them before the data arrives,
+    :func:`warm_up`). The renderer clears its buffer before each draw, so the pixels are those
+    of a fresh one.
+    """
+
+    def get_renderer(self):
+        w, h = self.get_width_height(physical=True)
+        key = w, h, self.figure.dpi
+        if self._lastKey != key:
+            renderer = _RENDERERS.get(key)
+            if renderer is None:
+                renderer = RendererAgg(w, h, self.figure.dpi)
+                if _RENDERERS:  # one mathtext parser (and its cache of parsed strings) for all sizes
+                    renderer.mathtext_parser = next(iter(_RENDERERS.values())).mathtext_parser
+                _RENDERERS[key] = renderer
+            self.renderer, self._lastKey = renderer, key
+        return self.renderer
+
+
 def _figure(figsize: tuple[float, float]) -> Figure:
     """A figure on its own Agg canvas: no pyplot, so no GUI backend and no global figure registry."""
     fig = Figure(figsize=figsize)
-    FigureCanvasAgg(fig)
+    _Canvas(fig)
     return fig
 
 
@@ -135,17 +164,126 @@ def draw(request: Mapping[str, Any]) -> tuple[int, int]:
     return size
 
 
-def serve(stdin=None, stdout=None) -> None:
-    """The figure process: read one pickled list of :func:`draw` requests from ``stdin`` (from the
-    process that started this one, nobody else), draw them, and pickle back ``[(width, height)]``
-    or ``{"error": traceback}``. An empty ``stdin`` (the run stopped or drew nothing) just exits."""
+def warm_up(dpi: int = 110) -> None:
+    """Draw a convergence figure of made-up data, to nowhere, so that the real one finds
+    matplotlib's fonts loaded, its mathtext parser built and its caches of text metrics and parsed
+    titles and tick labels filled (:class:`_Canvas`): about a third of a first convergence
+    figure's drawing time. The figure process does this while the run teaches. (A curriculum
+    figure gains next to nothing from it.)"""
+    t = np.arange(301.0)[:, None]
+    fall = np.exp(-t / np.array([[20.0, 40.0, 80.0]])) + 1e-3  # (T + 1, 3): 1 .. 1e-3
+    tables = {"warm-up": {"lambda_dist": 10 * fall, "mu_dist_T0": fall, "mu_dist_T1": 1e-3 * fall,
+                          "mu_gap_a": 1e-2 * fall, "mu_gap_b": 1e-5 * fall}}
+    fig = convergence_figure(tables, mu_tasks=(0, 1), features=("a", "b"))
+    fig.set_dpi(dpi)  # what png_bytes' savefig sets: the same renderer
+    fig.canvas.draw()
+    close(fig)
+
+
+def _cost(request: Mapping[str, Any]) -> int:
+    """A request's drawing time, roughly, in units of a one-panel curriculum figure."""
+    return 3 if request["kind"] == "convergence" else len(request.get("task_tables", ())) or 1
+
+
+def _reopen_fonts(check: bool = False) -> bool:
+    """In a forked copy: forget every loaded font, so that the copy opens the font files again.
+
+    An open file shares its read offset with the process it was inherited from, and FreeType
+    reading glyphs through one offset from two processes at once reads garbage ("too many
+    hints"). matplotlib keeps fonts in its font cache and in its cache of parsed mathtext (which
+    holds the fonts its glyphs are drawn from): both are emptied. ``check=True`` only says
+    whether this matplotlib has those caches (without them nothing is forked).
+    """
+    from matplotlib import font_manager
+    from matplotlib.mathtext import MathTextParser
+
+    caches = [getattr(getattr(font_manager, "_get_font", None), "cache_clear", None),
+              getattr(getattr(MathTextParser, "_parse_cached", None), "cache_clear", None)]
+    if check or None in caches:
+        return None not in caches
+    for clear in caches:
+        clear()
+    return True
+
+
+def draw_all(requests: Sequence[Mapping[str, Any]], processes: int = 1) -> list[tuple[int, int]]:
+    """:func:`draw` every request; with ``processes > 1`` (and ``os.fork``), in that many processes
+    at once: this one and forked copies, each with a share of about equal cost. The sizes come
+    back in request order; a copy that fails raises ``RuntimeError`` with its traceback."""
+    n = len(requests)
+    processes = max(1, min(processes, n)) if hasattr(os, "fork") and _reopen_fonts(check=True) else 1
+    shares: list[list[int]] = [[] for _ in range(processes)]
+    load = [0] * processes
+    for i in sorted(range(n), key=lambda i: -_cost(requests[i])):  # longest first, to the least loaded
+        j = load.index(min(load))
+        shares[j].append(i)
+        load[j] += _cost(requests[i])
+    children = []
+    for share in shares[1:]:
+        read_fd, write_fd = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the copy: draw its share, send the sizes, and end without any clean-up
+            code = 0
+            try:
+                os.close(read_fd)
+                _reopen_fonts()
+                try:
+                    reply: Any = [draw(requests[i]) for i in share]
+                except BaseException:  # noqa: BLE001 - reported to the parent
+                    reply = {"error": traceback.format_exc()}
+                with os.fdopen(write_fd, "wb") as f:
+                    f.write(pickle.dumps(reply))
+            except BaseException:  # noqa: BLE001
+                code = 1
+            os._exit(code)
+        os.close(write_fd)
+        children.append((pid, read_fd, share))
+    sizes: list[Any] = [None] * n
+    errors = []
+    try:
+        for i in shares[0]:
+            sizes[i] = draw(requests[i])
+    finally:
+        for pid, read_fd, share in children:
+            with os.fdopen(read_fd, "rb") as f:
+                data = f.read()
+            os.waitpid(pid, 0)
+            reply = pickle.loads(data) if data else {"error": "the drawing process died"}
+            if isinstance(reply, dict):
+                errors.append(reply["error"])
+            else:
+                for i, size in zip(share, reply):
+                    sizes[i] = size
+    if errors:
+        raise RuntimeError("a figure failed in a drawing process:\n" + errors[0])
+    return sizes
+
+
+def serve(stdin=None, stdout=None, *, processes: int | None = None) -> None:
+    """The figure process: fill matplotlib's caches (:func:`warm_up`) while waiting, read one
+    pickled list of :func:`draw` requests from ``stdin`` (from the process that started this one,
+    nobody else), draw them (:func:`draw_all`, on every core this process may use: the run only
+    waits meanwhile), and pickle back ``[(width, height)]`` or ``{"error": traceback}``. An empty
+    ``stdin`` (the run stopped or drew nothing) just exits."""
     stdin = sys.stdin.buffer if stdin is None else stdin
     stdout = sys.stdout.buffer if stdout is None else stdout
+    if processes is None:
+        processes = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+    try:
+        waiting = bool(select.select([stdin], [], [], 0)[0])  # the requests (or the end) came already
+    except (OSError, ValueError, TypeError):  # not a pipe (a test's buffer)
+        waiting = False
+    if not waiting:
+        try:
+            warm_up()
+        except Exception:  # noqa: BLE001 - only a head start: the real figures report their own errors
+            pass
     data = stdin.read()
     if not data:
         return
     try:
-        reply: Any = [draw(r) for r in pickle.loads(data)]
+        reply: Any = draw_all(pickle.loads(data), processes)
     except Exception:  # noqa: BLE001 - reported to the run, which then draws in its own process
         reply = {"error": traceback.format_exc()}
     stdout.write(pickle.dumps(reply))

@@ -11,14 +11,16 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import os
+from itertools import chain
 from typing import Mapping, Sequence
 
 import numpy as np
 import torch
 
 __all__ = ["ID_COLUMNS", "MetricsLog", "TensorBoardLog", "format_header", "format_rows", "read_metrics", "tables_of",
-           "tensorboard_last_step"]
+           "task_histograms", "tensorboard_last_step"]
 
 Tensor = torch.Tensor
 ID_COLUMNS = ("teacher", "run", "step", "task")
@@ -161,6 +163,11 @@ def read_metrics(path: str) -> dict[str, dict[str, np.ndarray]]:
         ValueError: naming the file and line of a row that is cut short or not numeric.
     """
     with open(path, newline="") as f:
+        text = f.read()
+    fast = _read_plain(text)
+    if fast is not None:
+        return fast
+    with io.StringIO(text, newline="") as f:
         reader = csv.reader(f)
         columns = next(reader, None)
         if not columns or columns[: len(ID_COLUMNS)] != list(ID_COLUMNS):
@@ -189,6 +196,44 @@ def read_metrics(path: str) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
+def _read_plain(text: str) -> dict[str, dict[str, np.ndarray]] | None:
+    """:func:`read_metrics` for a file without quotes or stray carriage returns and with every row
+    whole and numeric (what this module writes), in one pass of ``str.split`` and array indexing;
+    ``None`` for anything else, which the ``csv`` reader then reads (and names the bad line)."""
+    if '"' in text or text.count("\r") != text.count("\r\n"):
+        return None
+    lines = text.replace("\r\n", "\n").split("\n")
+    if lines[-1] == "":
+        lines.pop()
+    columns = lines[0].split(",") if lines else []
+    if columns[: len(ID_COLUMNS)] != list(ID_COLUMNS):
+        return None
+    rows = [line.split(",") for line in lines[1:]]
+    width = len(columns)
+    if any(len(r) != width for r in rows):
+        return None
+    try:
+        run = np.array([int(r[1]) for r in rows], dtype=np.int64)
+        step = np.array([int(r[2]) for r in rows], dtype=np.int64)
+        values = np.array(list(map(float, chain.from_iterable(r[3:] for r in rows))), dtype=np.float64)
+    except (ValueError, OverflowError):
+        return None
+    values = values.reshape(len(rows), width - 3)
+    names = np.array([r[0] for r in rows], dtype=object)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for teacher in sorted(set(names.tolist())):
+        sel = names == teacher
+        steps, i = np.unique(step[sel], return_inverse=True)
+        runs, j = np.unique(run[sel], return_inverse=True)
+        table = {}
+        for c, v in zip(columns[1:], (run[sel], step[sel], *values[sel].T)):
+            t = np.full((len(steps), len(runs)), np.nan)
+            t[i, j] = v  # a repeated (step, run): the last row, as the row-by-row reading gives
+            table[c] = t
+        out[teacher] = table
+    return out
+
+
 class TensorBoardLog:
     """Means over runs as scalars, the chosen tasks as a histogram, figures and the config.
 
@@ -208,21 +253,21 @@ class TensorBoardLog:
         one event each): the per-call overhead of the writer was as large as the teaching step.
         """
         from tensorboard.compat.proto.summary_pb2 import Summary
-        from torch.utils.tensorboard.summary import histogram
 
         present = ~np.isnan(values).all(axis=1)  # (n, C): a column this step did not have is not logged
         means, maxes = values.mean(axis=1), values.max(axis=1)  # (n, C)
         writer = self.writer._get_file_writer()
         tags = [f"metrics/{k}" for k in columns]
         extra = [(j, f"teacher/{k}_max") for j, k in enumerate(columns) if k in ("delta", "beta")]
+        later = steps > 0
+        histograms = iter(task_histograms(tasks[later], self.writer.default_bins))
+        picked = iter(_most_picked(tasks[later]).tolist())
         for i, step in enumerate(steps.tolist()):
             vals = [Summary.Value(tag=tag, simple_value=float(m)) for tag, m, ok in zip(tags, means[i], present[i]) if ok]
             vals += [Summary.Value(tag=tag, simple_value=float(maxes[i, j])) for j, tag in extra if present[i, j]]
             if step > 0:
-                t = tasks[i]
-                vals += list(histogram("curriculum/task", t, bins=self.writer.default_bins).value)
-                picked = float(np.bincount(np.clip(t, 0, None)).argmax())
-                vals.append(Summary.Value(tag="curriculum/most_picked_task", simple_value=picked))
+                vals.append(Summary.Value(tag="curriculum/task", histo=next(histograms)))
+                vals.append(Summary.Value(tag="curriculum/most_picked_task", simple_value=float(next(picked))))
             writer.add_summary(Summary(value=vals), step)
 
     def add_config(self, text: str, hparams: Mapping[str, float | int | str | bool], final: Mapping[str, float]) -> None:
@@ -241,6 +286,50 @@ class TensorBoardLog:
 
     def close(self) -> None:
         self.writer.close()
+
+
+def _most_picked(tasks: np.ndarray) -> np.ndarray:
+    """``(n,)``: each row's most frequent task, the smallest on ties (negative tasks count as 0)."""
+    t = np.clip(tasks, 0, None)
+    if t.size == 0:
+        return np.zeros(len(t), dtype=np.int64)
+    counts = np.zeros((len(t), int(t.max()) + 1), dtype=np.int64)
+    np.add.at(counts, (np.arange(len(t))[:, None], t), 1)
+    return counts.argmax(axis=1)
+
+
+def task_histograms(tasks: np.ndarray, bins: Sequence[float]) -> list:
+    """One TensorBoard ``HistogramProto`` per row of ``tasks (n, R)``, with the ``bins`` edges.
+
+    The same protos as ``torch.utils.tensorboard.summary.histogram`` builds row by row (its
+    ``np.histogram`` over ~1500 edges was most of a block's logging time), from one bin search
+    for the whole block: per row, the buckets from the one before the first filled bin to the last
+    filled bin, each with its right edge.
+    """
+    from tensorboard.compat.proto.summary_pb2 import HistogramProto
+
+    if tasks.size == 0:
+        return []
+    edges = np.asarray(bins, dtype=np.float64)
+    values = tasks.astype(np.float64)
+    if values.min() < edges[0] or values.max() > edges[-1]:  # not the car world's case
+        from torch.utils.tensorboard.summary import make_histogram
+
+        return [make_histogram(v, bins) for v in values]
+    # np.histogram's bins are [e_i, e_{i+1}), the last one closed on the right.
+    index = np.minimum(np.searchsorted(edges, values, side="right") - 1, len(edges) - 2)  # (n, R)
+    lo, hi = index.min(axis=1), index.max(axis=1)
+    sums, squares = values.sum(axis=1), np.einsum("ij,ij->i", values, values)
+    mins, maxs = values.min(axis=1), values.max(axis=1)
+    limits: dict[tuple[int, int], list[float]] = {}  # right edges: bucket a-1's is e_a, ..., bucket b's is e_{b+1}
+    out = []
+    for i, (a, b) in enumerate(zip(lo.tolist(), hi.tolist())):
+        if (a, b) not in limits:
+            limits[a, b] = edges[a: b + 2].tolist()
+        counts = np.bincount(index[i] - (a - 1), minlength=b - a + 2)  # the empty bucket left of the first, a .. b
+        out.append(HistogramProto(min=mins[i], max=maxs[i], num=values.shape[1], sum=sums[i], sum_squares=squares[i],
+                                  bucket_limit=limits[a, b], bucket=counts.tolist()))
+    return out
 
 
 def tensorboard_last_step(log_dir: str) -> int:

@@ -521,18 +521,11 @@ def _run_many(cfgs, out_dirs, state, started, worker) -> list[dict[str, Any]]:
         return [job.interrupted(stop["signal"]) for job in jobs]
     requests = [_figure_requests(job.out_dir, job.exp, job.log) if job.figures else [] for job in jobs]
     flat = [r for rs in requests for r in rs]
-    # A sweep's many figures: the helper draws half and this process the other half, one per core.
-    split = (len(flat) + 1) // 2 if len(flat) > 2 else len(flat)
-    if worker is not None:
-        worker.submit(flat[:split])
+    if worker is not None:  # it draws them on every core (plots.draw_all) while this process waits
+        worker.submit(flat)
     for job in jobs:  # while the figures are drawn
         job.outcome()
-    here = []
-    if split < len(flat):
-        from .plots import draw
-
-        here = [draw(r) for r in flat[split:]]
-    sizes = iter((worker.result() if worker is not None else []) + here)
+    sizes = iter(worker.result() if worker is not None else [])
     return [job.finish(loop_seconds, (rs, [next(sizes) for _ in rs]) if job.figures else None)
             for job, rs in zip(jobs, requests)]
 
@@ -568,8 +561,10 @@ class FigureWorker:
         code = ("import sys; sys.path[:] = [p for p in sys.path if p not in ('', '.')]; import runpy; "
                 f"runpy.run_path({plots!r})['serve']()")
         try:
+            # One thread per process: it forks to draw on several cores (BLAS threads and fork do not mix).
+            env = {**os.environ, **{k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}}
             self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=subprocess.DEVNULL, start_new_session=True)
+                                         stderr=subprocess.DEVNULL, start_new_session=True, env=env)
         except OSError:
             self.proc = None
 

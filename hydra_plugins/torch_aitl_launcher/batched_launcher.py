@@ -31,7 +31,10 @@ class BatchedLauncher(Launcher):
         self.hydra_context: Optional[Any] = None
 
     def setup(self, *, hydra_context, task_function, config) -> None:
+        from torch_aitl.launcher import compose_once
+
         self.config, self.hydra_context, self.task_function = config, hydra_context, task_function
+        compose_once(hydra_context.config_loader)  # the sweeper's check and the launch share each job's compose
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int):
         from torch_aitl.launcher import launch
