@@ -5,14 +5,18 @@ the table gives the median wall time over the repeats, with ``python -c "import 
 floor that no run can go below. ``--baseline DIR`` also times the same commands with another
 source tree (e.g. ``git worktree add /tmp/main main``, or ``git archive main | tar -x -C DIR``):
 the two trees alternate, repeat by repeat, so that both see the same load, and the table gives
-both medians. Timings on a shared machine are noisy: compare numbers taken in the same
-invocation only.
+both medians. The CPU column is the median of user + system seconds of the command and the
+processes it waited for (the figure process among them): less sensitive to a busy machine than
+the wall time, but a sum over processes, not a duration.
+Timings on a shared machine are noisy: compare numbers taken in the same invocation only; the
+load average is printed before and after.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -34,17 +38,22 @@ COMMANDS = {
 }
 
 
-def time_command(args: list[str], *, root: str = ROOT, repeats: int = 1) -> list[float]:
+def time_command(args: list[str], *, root: str = ROOT, repeats: int = 1, cpu: list[float] | None = None) -> list[float]:
     """Wall seconds of ``python <args>`` (``{train}``: ``root``'s train.py) run ``repeats`` times, each in a
-    fresh scratch directory with ``root`` on ``PYTHONPATH``."""
+    fresh scratch directory with ``root`` on ``PYTHONPATH``. ``cpu``, if given, gets each run's CPU
+    seconds (user + system, of the command and every process it waited for: the figure process too)."""
     env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
     args = [a.replace("{train}", os.path.join(root, "train.py")) for a in args]
     times = []
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as tmp:
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
             res = subprocess.run([sys.executable, *args], cwd=tmp, env=env, capture_output=True, text=True)
             times.append(time.perf_counter() - t0)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if cpu is not None:
+            cpu.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
         if res.returncode != 0:
             raise RuntimeError(f"{' '.join(args)} exited {res.returncode}:\n{res.stderr[-2000:]}")
     return times
@@ -57,26 +66,31 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--baseline", default=None, help="another source tree to time the same commands with")
     args = parser.parse_args(argv)
     trees = [("this tree", ROOT)] + ([("baseline", os.path.abspath(args.baseline))] if args.baseline else [])
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} ({os.cpu_count()} CPUs)")
     if args.baseline:
-        print("| command | baseline median s | this tree median s | baseline min-max | this tree min-max | repeats |\n"
-              "|---|---|---|---|---|---|")
+        print("| command | baseline median s | this tree median s | baseline min-max | this tree min-max | "
+              "baseline CPU s | this tree CPU s | repeats |\n|---|---|---|---|---|---|---|---|")
     else:
-        print("| command | median s | min s | max s | repeats |\n|---|---|---|---|---|")
+        print("| command | median s | min s | max s | CPU s | repeats |\n|---|---|---|---|---|---|")
     for name, cmd in COMMANDS.items():
         if args.only and not any(s in name for s in args.only):
             continue
         floor = name.endswith("(floor)")
         times: dict[str, list[float]] = {label: [] for label, _ in trees}
+        cpus: dict[str, list[float]] = {label: [] for label, _ in trees}
         for _ in range(args.repeats):  # alternate the trees: both see the same load
             for label, root in (trees[:1] if floor else trees):
-                times[label] += time_command(cmd, root=root)
-        t = times["this tree"]
+                times[label] += time_command(cmd, root=root, cpu=cpus[label])
+        t, tc = times["this tree"], cpus["this tree"]
         if args.baseline:
-            b = times["baseline"] or t
+            b, bc = (times["baseline"], cpus["baseline"]) if times["baseline"] else (t, tc)
             print(f"| `{name}` | {statistics.median(b):.2f} | {statistics.median(t):.2f} | {min(b):.2f}-{max(b):.2f} | "
-                  f"{min(t):.2f}-{max(t):.2f} | {len(t)} |", flush=True)
+                  f"{min(t):.2f}-{max(t):.2f} | {statistics.median(bc):.2f} | {statistics.median(tc):.2f} | {len(t)} |",
+                  flush=True)
         else:
-            print(f"| `{name}` | {statistics.median(t):.2f} | {min(t):.2f} | {max(t):.2f} | {len(t)} |", flush=True)
+            print(f"| `{name}` | {statistics.median(t):.2f} | {min(t):.2f} | {max(t):.2f} | {statistics.median(tc):.2f} | "
+                  f"{len(t)} |", flush=True)
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

@@ -127,7 +127,8 @@ def test_an_interrupted_sweep_exits_with_the_signal_and_runs_no_further_job(tmp_
     # One job at a time (Hydra's basic launcher); the batched launcher's interruption: test_launcher.py.
     sweep = tmp_path / "sweep"
     proc = _popen(tmp_path, "-m", "hydra/launcher=basic", f"hydra.sweep.dir={sweep}", "teacher=agnostic,assistive",
-                  "steps=150", "runs=4", "logging.flush_every=2", "logging.figures=false", *FAST[1:])
+                  "steps=150", "runs=4", "logging.flush_every=2", "logging.flush_seconds=0", "logging.figures=false",
+                  *FAST[1:])
     wait_for_checkpoint(sweep / "0" / "checkpoint.pt", 2, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
@@ -340,3 +341,92 @@ def test_train_refuses_a_run_too_big_for_memory_before_computing(tmp_path):
     assert res.returncode == 2 and "runs=100000000" in res.stderr and "GiB available" in res.stderr
     assert "Traceback" not in res.stderr and sorted(p.name for p in (tmp_path / "run").iterdir()) == [".lock"]
     assert time.perf_counter() - t0 < 120
+
+
+# ---------------------------------------------------------------------------- blocks and logs
+
+
+def _block_steps(monkeypatch, overrides, tmp_path):
+    """The steps at which a run writes its blocks (and checkpoints), and its metrics.csv bytes."""
+    steps = []
+    write = runner._Job.checkpoint
+
+    def recording(self, **kw):
+        steps.append(self.exp.t)
+        return write(self, **kw)
+
+    monkeypatch.setattr(runner._Job, "checkpoint", recording)
+    run(_compose([*SMALL, *overrides]), str(tmp_path))
+    return steps, (tmp_path / "metrics.csv").read_bytes()
+
+
+def test_blocks_follow_flush_every_and_flush_seconds_and_write_the_same_rows(tmp_path, monkeypatch):
+    every, rows_every = _block_steps(monkeypatch, ["logging.flush_seconds=0"], tmp_path / "every")
+    assert every == [0, 4, 8, 12]  # flush_every=4
+    # A block at most every hour: the first step's, then the last (and a signal's, elsewhere).
+    rare, rows_rare = _block_steps(monkeypatch, ["logging.flush_seconds=3600"], tmp_path / "rare")
+    assert rare == [0, 12]
+    assert rows_rare == rows_every
+    load = load_checkpoint(str(tmp_path / "rare" / "checkpoint.pt"))
+    assert load["step"] == 12 and load["log"]["bytes"] == len(rows_rare)
+
+
+def test_flush_seconds_must_be_a_non_negative_number(tmp_path):
+    res = _train(tmp_path, f"hydra.run.dir={tmp_path / 'run'}", "logging.flush_seconds=-1", *SMALL)
+    assert res.returncode == 2 and "logging.flush_seconds=-1" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_task_histograms_are_the_protos_tensorboard_builds_row_by_row(tmp_path):
+    import numpy as np
+    from torch.utils.tensorboard import SummaryWriter
+    from torch.utils.tensorboard.summary import make_histogram
+
+    from torch_aitl.records import task_histograms
+
+    writer = SummaryWriter(str(tmp_path))
+    bins = writer.default_bins  # what TensorBoardLog.write_block uses
+    writer.close()
+    gen = np.random.default_rng(0)
+    for tasks in (gen.integers(0, 8, (40, 30)), gen.integers(0, 300, (5, 7)), np.full((3, 4), 5),
+                  np.array([[-1, 0, 7], [2, 2, 2]]), np.array([[0.5, 1e25, 3.0]])):  # the last: outside the bins
+        got = task_histograms(tasks, bins)
+        want = [make_histogram(row.astype(float), bins) for row in tasks]
+        assert [h.SerializeToString() for h in got] == [h.SerializeToString() for h in want]
+
+
+def test_read_metrics_reads_plain_files_as_the_csv_reader_does(tmp_path, partial_and_full):
+    import numpy as np
+
+    from torch_aitl import records
+
+    _, full = partial_and_full
+    text = (full / "metrics.csv").read_bytes().decode()
+    lines = text.split("\r\n")
+    variants = {"as written": text, "LF endings": text.replace("\r\n", "\n"),
+                "a repeated and a missing row": "\r\n".join(lines[:5] + lines[7:12] + lines[3:4]) + "\r\n",
+                "two teachers": text + "\r\n".join(x.replace("agnostic", "other", 1) for x in lines[1:6]) + "\r\n",
+                "quoted names": text.replace("agnostic", '"agno,stic"')}
+    for name, data in variants.items():
+        path = tmp_path / "m.csv"
+        path.write_bytes(data.encode())
+        fast = records.read_metrics(str(path))
+        assert ('"' in data) == (records._read_plain(data) is None), name
+        with open(path, newline="") as f:  # the reference: the csv module, row by row
+            import csv
+
+            rows = list(csv.reader(f))
+        for teacher in {r[0] for r in rows[1:]}:
+            sub = [r for r in rows[1:] if r[0] == teacher]
+            steps, runs = sorted({int(r[2]) for r in sub}), sorted({int(r[1]) for r in sub})
+            for r in sub:
+                i, j = steps.index(int(r[2])), runs.index(int(r[1]))
+                last = [x for x in sub if x[1] == r[1] and x[2] == r[2]][-1]
+                for c, v in zip(rows[0][3:], last[3:]):
+                    assert np.array_equal(fast[teacher][c][i, j], float(v), equal_nan=True), (name, c)
+            assert fast[teacher]["lambda_dist"].shape == (len(steps), len(runs))
+    for bad, message in (("\r\n".join(lines[:4] + [""] + lines[4:]), "line 5 has 0 fields"),
+                         (text.replace(",0.", ",x.", 1), "is not numeric")):
+        path = tmp_path / "bad.csv"
+        path.write_bytes(bad.encode())
+        with pytest.raises(ValueError, match=message):
+            records.read_metrics(str(path))

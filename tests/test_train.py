@@ -113,7 +113,7 @@ def _read(path):
 
 def test_killed_run_resumes_to_identical_metrics(tmp_path):
     common = ["steps=150", "runs=8", "teacher=agnostic", "logging.progress=false", "logging.figures=false",
-              "logging.flush_every=1", "learner.init.method=gradient", "learner.init.iters=10"]
+              "logging.flush_every=1", "logging.flush_seconds=0", "learner.init.method=gradient", "learner.init.iters=10"]
     full_dir, cut_dir = tmp_path / "full", tmp_path / "cut"
     full_dir.mkdir(), cut_dir.mkdir()
     _train(full_dir, *common)
@@ -194,6 +194,31 @@ def test_the_figure_process_draws_the_bytes_drawn_in_process(tmp_path):
     for a, b in zip(here, there):
         assert Path(a["path"]).read_bytes() == Path(b["path"]).read_bytes()
     assert worker.proc is None
+
+
+def test_figures_drawn_after_the_warm_up_and_on_two_processes_are_the_bytes_drawn_in_process(tmp_path):
+    # The figure process's own path (plots.py run by file path): warm_up() while the run teaches,
+    # then draw_all() on two processes (a forked copy draws a share); sizes in request order.
+    import pickle
+
+    from torch_aitl.plots import draw
+
+    (tmp_path / "here").mkdir()
+    (tmp_path / "there").mkdir()
+    here = _figure_requests(tmp_path / "here") * 2  # four figures: two each
+    for k, r in enumerate(here):
+        r["path"] = r["path"].replace(".png", f"{k}.png")
+    sizes_here = [draw(r) for r in here]
+    there = [{**r, "path": r["path"].replace("/here/", "/there/")} for r in here]
+    (tmp_path / "requests.pkl").write_bytes(pickle.dumps(there))
+    plots = ROOT / "torch_aitl" / "plots.py"
+    code = (f"import pickle, runpy; m = runpy.run_path({str(plots)!r}); m['warm_up'](); "
+            f"print(m['draw_all'](pickle.load(open({str(tmp_path / 'requests.pkl')!r}, 'rb')), 2))")
+    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == str(sizes_here)
+    for a, b in zip(here, there):
+        assert Path(a["path"]).read_bytes() == Path(b["path"]).read_bytes(), a["path"]
 
 
 def test_a_dead_figure_process_falls_back_to_drawing_in_process(tmp_path):

@@ -533,6 +533,8 @@ class LoggingConfig:
     figures: bool = opt(True, boolean, "convergence.png and curriculum.png")
     progress: bool = opt(True, boolean, "tqdm progress bar")
     flush_every: int = opt(10, integer(1, what="steps between flushes"), "steps between flushes and checkpoints")
+    flush_seconds: float = opt(1.0, number(0, what="a number of seconds >= 0"),
+                               "and at least this long between them (0: every flush_every steps)")
 
 
 @dataclass

@@ -1,7 +1,8 @@
 """Run a configured experiment with its logs: ``metrics.csv``, TensorBoard, figures, checkpoints.
 
 Used by ``train.py`` (which first locks the run directory, :mod:`torch_aitl.rundir`). Rows are
-buffered and written in blocks every ``logging.flush_every`` steps; after each block the files
+buffered and written in blocks every ``logging.flush_every`` steps, at least
+``logging.flush_seconds`` apart (a block a second at most by default); after each block the files
 are synced and a checkpoint is written atomically (write, then rename). The checkpoint records
 what the logs hold at that moment: every row, their count, the byte size and SHA-256 of
 ``metrics.csv``, and TensorBoard's last step. Ctrl-C or SIGTERM lets the current step finish,
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import pickle
 import signal
@@ -31,6 +33,7 @@ from typing import Any, Sequence
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from .config import LoggingConfig
 from .experiment import Experiment, build_experiment, run_batched
 from .records import MetricsLog, TensorBoardLog, format_header, format_rows, tensorboard_last_step
 
@@ -40,7 +43,7 @@ __all__ = ["CHECKPOINT", "RESUME_OVERRIDABLE", "Interrupted", "save_checkpoint",
 CHECKPOINT = "checkpoint.pt"
 FORMAT = 2  # 2: the checkpoint records the logs (rows, size, digest, TensorBoard step)
 # Keys a resume may change: they change how the run is logged, never what it computes.
-RESUME_OVERRIDABLE = ("logging.progress", "logging.figures", "logging.flush_every", "threads")
+RESUME_OVERRIDABLE = ("logging.progress", "logging.figures", "logging.flush_every", "logging.flush_seconds", "threads")
 
 
 class Interrupted(Exception):
@@ -282,7 +285,9 @@ class _Job:
         os.makedirs(out_dir, exist_ok=True)
         self.cfg_yaml = OmegaConf.to_yaml(cfg)
         log_cfg = cfg.get("logging", {}) or {}
-        self.flush_every = max(1, int(log_cfg.get("flush_every", 10)))
+        self.flush_every = max(1, int(log_cfg.get("flush_every", LoggingConfig.flush_every)))
+        self.flush_seconds = float(log_cfg.get("flush_seconds", LoggingConfig.flush_seconds))
+        self.flushed_at = -math.inf  # perf_counter() of the last block: the first block is step 0's
         self.figures = bool(log_cfg.get("figures", True))
         self.csv_path, self.ckpt_path = os.path.join(out_dir, "metrics.csv"), os.path.join(out_dir, CHECKPOINT)
         timing = dict(state.get("timing") or {}) if state else {}
@@ -319,6 +324,11 @@ class _Job:
         for note in notes:
             print(note)
 
+    def due(self) -> bool:
+        """Whether ``logging.flush_seconds`` have passed since the last block (checked every
+        ``logging.flush_every`` steps): a fast run writes a block a second, not every 10 steps."""
+        return time.perf_counter() - self.flushed_at >= self.flush_seconds
+
     def checkpoint(self, *, durable: bool) -> None:
         """Write the buffered rows, sync the logs, then record them in a checkpoint.
 
@@ -338,6 +348,7 @@ class _Job:
                         timing={"wall_seconds": self.wall0 + now - self.started,
                                 "loop_seconds": self.loop0 + now - self.loop_start, "processes": self.processes})
         self.checkpointed = exp.t
+        self.flushed_at = time.perf_counter()
 
     def interrupted(self, signum: int) -> dict[str, Any]:
         self.log.close()
@@ -475,7 +486,7 @@ def _run_many(cfgs, out_dirs, state, started, worker) -> list[dict[str, Any]]:
             exp = job.exp
             job.log.add(t, row)
             # Checkpoints are written only here, between steps, where learner, teacher and logs agree.
-            if t % job.flush_every == 0 or stop or t == exp.steps:
+            if stop or t == exp.steps or (t % job.flush_every == 0 and job.due()):
                 job.checkpoint(durable=bool(stop) or t == exp.steps)
             # The loop reports the experiments of a step in order: after the last one every job
             # stands at step t, the only place where all of them can stop together.
