@@ -11,6 +11,50 @@ import time
 
 STARTED = time.perf_counter()  # before the imports: summary.json's wall time includes them
 
+import os  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+# Not a run (Hydra prints something and exits), or no figures asked for on the command line.
+_NO_RUN = {"-h", "--help", "--hydra-help", "-c", "--cfg", "-i", "--info", "-sc", "--shell-completion", "-p", "--package"}
+_FIGURES_OFF = {"false", "0", "no", "off"}
+
+
+def _start_figure_process() -> "subprocess.Popen | None":
+    """Start the run's figure process now, before torch is imported (1.5-2 s on one core, while the
+    other is idle): ``torch_aitl.runner.FigureWorker``'s command, which the run then adopts, so
+    that matplotlib is imported and warmed up long before the figures are due. Not started for
+    ``logging.figures=false`` on the command line or a command that runs nothing; a run whose
+    config turns figures off lets it go (it exits at the end of its input)."""
+    args = [a.lower() for a in sys.argv[1:]]
+    if any(a in _NO_RUN for a in args) or any(a.lstrip("+~").startswith("logging.figures=")
+                                               and a.split("=", 1)[1] in _FIGURES_OFF for a in args):
+        return None
+    env = {**os.environ, **{k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}}
+    try:
+        return subprocess.Popen(_figure_command(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                stderr=subprocess.DEVNULL, start_new_session=True, env=env)
+    except OSError:
+        return None
+
+
+def _figure_command() -> list[str]:
+    """``FigureWorker.command()`` of this tree's torch_aitl, without importing it (it imports torch);
+    tests/test_train.py checks that the two agree."""
+    plots = os.path.join(os.path.dirname(os.path.abspath(__file__)), "torch_aitl", "plots.py")
+    code = ("import sys; sys.path[:] = [p for p in sys.path if p not in ('', '.')]; import runpy; "
+            f"runpy.run_path({plots!r})['serve']()")
+    return [sys.executable, "-c", code]
+
+
+_FIGURE_PROCESS = [_start_figure_process()] if __name__ == "__main__" else []
+
+
+def take_figure_process() -> "subprocess.Popen | None":
+    """The figure process started above, once (the first run takes it; later runs start their own)."""
+    return _FIGURE_PROCESS.pop() if _FIGURE_PROCESS else None
+
+
 import hydra  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
@@ -25,7 +69,7 @@ register_resolvers()  # conf/config.yaml's hydra.run.dir uses them
 def main(cfg: DictConfig) -> dict:
     hc = HydraConfig.get()
     spec = JobSpec(cfg, hc.runtime.output_dir, hc, list(hc.overrides.task))
-    return run_jobs([spec], started=STARTED)[0]
+    return run_jobs([spec], started=STARTED, figure_process=take_figure_process())[0]
 
 
 def _exit_now(code) -> None:
@@ -37,8 +81,6 @@ def _exit_now(code) -> None:
     ``import torch`` takes about half a second and writes nothing.
     """
     import atexit
-    import os
-    import sys
     import threading
 
     if code is not None and not isinstance(code, int):  # sys.exit("message"): printed, status 1

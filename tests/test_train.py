@@ -221,6 +221,27 @@ def test_figures_drawn_after_the_warm_up_and_on_two_processes_are_the_bytes_draw
         assert Path(a["path"]).read_bytes() == Path(b["path"]).read_bytes(), a["path"]
 
 
+def test_train_py_starts_the_figure_process_the_runner_adopts(tmp_path):
+    import runpy
+
+    from torch_aitl.runner import FigureWorker
+
+    train = runpy.run_path(str(ROOT / "train.py"), run_name="not_main")  # defines, starts nothing
+    assert train["take_figure_process"]() is None
+    assert train["_figure_command"]() == FigureWorker.command()
+    early = subprocess.Popen(FigureWorker.command(), stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    worker = FigureWorker(early)
+    assert worker.proc is early  # adopted: no second process
+    requests = _figure_requests(tmp_path)
+    worker.submit(requests)
+    assert len(worker.result()) == 2 and all(Path(r["path"]).stat().st_size > 0 for r in requests)
+    other = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE)
+    worker = FigureWorker(other)  # not the figure command: let go, and a process of its own started
+    assert worker.proc is not other and other.wait(timeout=60) == 0
+    worker.close()
+
+
 def test_a_dead_figure_process_falls_back_to_drawing_in_process(tmp_path):
     from torch_aitl.runner import FigureWorker
 

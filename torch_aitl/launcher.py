@@ -52,8 +52,11 @@ def _fail(code: int, message: str) -> None:
     sys.exit(code)
 
 
-def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None) -> list[dict]:
+def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_process=None) -> list[dict]:
     """Run the jobs as one program (one job: ``train.py``'s run); returns their summaries.
+
+    ``figure_process``: the figure process ``train.py`` started before it imported torch
+    (:class:`torch_aitl.runner.FigureWorker`), for the program's figures.
 
     Exits (``SystemExit``) with 3 if a run directory is held by another process, 2 for a bad
     config, resume or memory estimate, 1 for any other failure, ``128 + N`` when signal ``N``
@@ -83,12 +86,14 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None) -> list[
                 if not spec.cfg.get("resume"):
                     check_memory(spec.cfg)  # also in run(); here so that a refused run leaves no .hydra/ behind
                     write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
-                summaries = [run(spec.cfg, spec.out_dir, overrides=spec.overrides, started=started)]
+                summaries = [run(spec.cfg, spec.out_dir, overrides=spec.overrides, started=started,
+                                 figure_process=figure_process)]
             else:
                 check_memory([s.cfg for s in specs])
                 for spec in specs:
                     write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
-                summaries = run_many([s.cfg for s in specs], [s.out_dir for s in specs], started=started)
+                summaries = run_many([s.cfg for s in specs], [s.out_dir for s in specs], started=started,
+                                     figure_process=figure_process)
         except (ConfigError, ValueError) as err:
             _fail(2, f"error: {err}")
         except Exception:  # noqa: BLE001 - a sweep must stop here, not go on to the next job
@@ -212,6 +217,7 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
 
     groups = _groups([key_of(i) for i in range(len(sweep_cfgs))])
     started = getattr(task_function, "__globals__", {}).get("STARTED")
+    take_figure_process = getattr(task_function, "__globals__", {}).get("take_figure_process", lambda: None)
     returns: list = [None] * len(sweep_cfgs)
     for group in groups:
         tasks = [task_cfgs[i] for i in group]
@@ -246,7 +252,8 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
             configure_log(sweep_cfgs[members[0]].hydra.job_logging, config.hydra.verbose)
             for i in members:
                 ctx.callbacks.on_job_start(config=sweep_cfgs[i], task_function=task_function)
-            summaries = run_jobs(specs, started=started)  # exits the sweep with the status of a job that did not finish
+            # Exits the sweep with the status of a job that did not finish.
+            summaries = run_jobs(specs, started=started, figure_process=take_figure_process())
             for i, ret, summary in zip(members, rets, summaries):
                 ret.return_value, ret.status = summary, JobStatus.COMPLETED
                 ret.task_name = JobRuntime.instance().get("name")

@@ -395,12 +395,15 @@ class _Job:
         return summary
 
 
-def run(cfg: DictConfig, out_dir: str, *, overrides: Sequence[str] = (), started: float | None = None) -> dict[str, Any]:
+def run(cfg: DictConfig, out_dir: str, *, overrides: Sequence[str] = (), started: float | None = None,
+        figure_process: subprocess.Popen | None = None) -> dict[str, Any]:
     """Run (or resume) the experiment of ``cfg`` and write its logs to ``out_dir``; returns the summary.
 
     Args:
         overrides: the command line's overrides (checked against the saved config on resume).
         started: ``time.perf_counter()`` when the process started (default: now), for the wall time.
+        figure_process: a figure process already started (``train.py`` starts one before it imports
+            torch, :class:`FigureWorker`); used if the run draws figures, else let go.
 
     Returns:
         The summary (also ``summary.json``); for an interrupted run ``{"interrupted": True,
@@ -410,27 +413,15 @@ def run(cfg: DictConfig, out_dir: str, *, overrides: Sequence[str] = (), started
         ValueError: a resume that conflicts with the saved run or whose checkpoint is unusable, or
             a run too big for the memory available.
     """
-    return run_many([cfg], [out_dir], overrides=overrides, started=started)[0]
+    return run_many([cfg], [out_dir], overrides=overrides, started=started, figure_process=figure_process)[0]
 
 
-def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: Sequence[str] = (),
-             started: float | None = None) -> list[dict[str, Any]]:
-    """Run several experiments as ONE batched program, each with its own logs in its own directory.
-
-    The experiments share what their configs share (world, target, initial fit:
-    :func:`~torch_aitl.experiment.build_experiments`) and step in lockstep
-    (:func:`~torch_aitl.experiment.run_batched`); every directory gets exactly what :func:`run`
-    alone would write there (the rows are those of the experiment run alone). A signal stops all
-    of them after the current step, each with its logs and a checkpoint, so that each can be
-    resumed alone (``resume=<its dir>``). Only :func:`run` (one config) resumes.
-
-    Returns:
-        one summary per config, as :func:`run`'s (all interrupted, or all finished).
-    """
+def _prepare(cfgs, out_dirs, overrides) -> tuple:
+    """:func:`run_many`'s checks: ``("finished", [summary])`` for a resume of a finished run, else
+    ``("run", cfgs, resume state or None)`` (a resume's config is the saved one)."""
     if len(cfgs) != len(out_dirs) or not cfgs:
         raise ValueError(f"run_many: expected one run directory per config, got {len(cfgs)} configs and "
                          f"{len(out_dirs)} directories")
-    started = time.perf_counter() if started is None else started
     state = None
     if len(cfgs) == 1 and cfgs[0].get("resume"):
         cfg, out_dir = cfgs[0], out_dirs[0]
@@ -441,13 +432,43 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
         if os.path.exists(os.path.join(out_dir, "summary.json")) and int(state["step"]) >= int(cfg.steps):
             print(f"resume: the run in {out_dir} already finished ({cfg.steps} steps); nothing to do")
             with open(os.path.join(out_dir, "summary.json")) as f:
-                return [json.load(f)]
+                return "finished", [json.load(f)]
         cfgs = [cfg]
     elif any(c.get("resume") for c in cfgs):
         raise ValueError("run_many: a resume continues one run; resume the runs one at a time")
     check_memory(cfgs)
+    return "run", cfgs, state
+
+
+def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: Sequence[str] = (),
+             started: float | None = None, figure_process: subprocess.Popen | None = None) -> list[dict[str, Any]]:
+    """Run several experiments as ONE batched program, each with its own logs in its own directory.
+
+    The experiments share what their configs share (world, target, initial fit:
+    :func:`~torch_aitl.experiment.build_experiments`) and step in lockstep
+    (:func:`~torch_aitl.experiment.run_batched`); every directory gets exactly what :func:`run`
+    alone would write there (the rows are those of the experiment run alone). A signal stops all
+    of them after the current step, each with its logs and a checkpoint, so that each can be
+    resumed alone (``resume=<its dir>``). Only :func:`run` (one config) resumes. ``figure_process``:
+    as for :func:`run`.
+
+    Returns:
+        one summary per config, as :func:`run`'s (all interrupted, or all finished).
+    """
+    try:
+        prepared = _prepare(cfgs, out_dirs, overrides)
+    except BaseException:
+        FigureWorker.let_go(figure_process)
+        raise
+    if prepared[0] == "finished":
+        FigureWorker.let_go(figure_process)
+        return prepared[1]
+    _, cfgs, state = prepared
+    started = time.perf_counter() if started is None else started
     figures = any(bool((c.get("logging", {}) or {}).get("figures", True)) for c in cfgs)
-    worker = FigureWorker() if figures else None  # imports matplotlib meanwhile
+    if not figures:
+        FigureWorker.let_go(figure_process)
+    worker = FigureWorker(figure_process) if figures else None  # imports matplotlib meanwhile
     try:
         return _run_many(cfgs, out_dirs, state, started, worker)
     finally:
@@ -565,19 +586,45 @@ class FigureWorker:
     process, a crash, an error), :meth:`draw` draws in this process instead.
     """
 
-    def __init__(self) -> None:
-        self.requests: list[dict[str, Any]] = []
-        plots = os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py")
+    #: Environment of the process: one thread each (it forks to draw on several cores, and BLAS
+    #: threads and fork do not mix).
+    ENV = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+
+    @staticmethod
+    def command(plots: str | None = None) -> list[str]:
+        """The process's command line (``plots``: the path of ``torch_aitl/plots.py``, this package's
+        by default). ``train.py`` starts the same command before it imports torch."""
+        plots = plots or os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py")
         # No script directory on sys.path: torch_aitl/io.py must not shadow the standard library's io.
         code = ("import sys; sys.path[:] = [p for p in sys.path if p not in ('', '.')]; import runpy; "
                 f"runpy.run_path({plots!r})['serve']()")
+        return [sys.executable, "-c", code]
+
+    def __init__(self, started: subprocess.Popen | None = None) -> None:
+        """Start the process, or adopt ``started`` (``train.py``'s, started before torch was imported)
+        if it runs :meth:`command` and is still alive (else it is let go and a new one starts)."""
+        self.requests: list[dict[str, Any]] = []
+        if started is not None and started.args == self.command() and started.poll() is None:
+            self.proc = started
+            return
+        if started is not None:
+            FigureWorker.let_go(started)
         try:
-            # One thread per process: it forks to draw on several cores (BLAS threads and fork do not mix).
-            env = {**os.environ, **{k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}}
-            self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=subprocess.DEVNULL, start_new_session=True, env=env)
+            self.proc = subprocess.Popen(self.command(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         stderr=subprocess.DEVNULL, start_new_session=True,
+                                         env={**os.environ, **self.ENV})
         except OSError:
             self.proc = None
+
+    @staticmethod
+    def let_go(proc: subprocess.Popen | None) -> None:
+        """End a process that will get no requests, without waiting for it (it exits at the end of its input)."""
+        if proc is not None:
+            for stream in (proc.stdin, proc.stdout):
+                try:
+                    stream.close()
+                except Exception:  # noqa: BLE001
+                    pass
 
     def submit(self, requests: list[dict[str, Any]]) -> None:
         """Hand the requests over (the process draws while this one writes the summaries)."""
