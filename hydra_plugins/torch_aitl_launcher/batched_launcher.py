@@ -1,7 +1,8 @@
 """Hydra launcher ``hydra/launcher=batched``: a sweep's jobs as one batched program where they can be.
 
 Hydra imports every module of the ``hydra_plugins`` namespace package at start-up, so this one
-imports nothing heavy: the work is :func:`torch_aitl.launcher.launch` (docs/runs.md, "Sweeps").
+imports nothing heavy: the work is :func:`torch_aitl.launcher.launch` (docs/runs.md, "Sweeps"),
+imported when a sweep sets the launcher up.
 """
 
 from dataclasses import dataclass
