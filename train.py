@@ -75,20 +75,23 @@ def main(cfg: DictConfig) -> dict:
 def _exit_now(code) -> None:
     """End the process as ``sys.exit(code)`` would, without the interpreter's teardown.
 
-    Everything a normal exit does for the outputs happens first: other threads are joined, the
-    ``atexit`` handlers run (logging's flush and close among them), the standard streams are
-    flushed. What is skipped is freeing every module and object one by one, which after
-    ``import torch`` takes about half a second and writes nothing.
+    Everything a normal exit does for the outputs happens first, in the interpreter's order:
+    ``threading``'s shutdown (its exit callbacks, e.g. those that stop a process pool's manager
+    thread, then the join of every other non-daemon thread), the ``atexit`` handlers (logging's
+    flush and close among them), the standard streams flushed. What is skipped is freeing every
+    module and object one by one, which after ``import torch`` takes about half a second and
+    writes nothing. Where ``threading`` has no ``_shutdown`` (not CPython), it exits normally.
     """
     import atexit
     import threading
 
+    shutdown = getattr(threading, "_shutdown", None)
+    if shutdown is None:
+        sys.exit(code)
     if code is not None and not isinstance(code, int):  # sys.exit("message"): printed, status 1
         print(code, file=sys.stderr)
         code = 1
-    for thread in threading.enumerate():  # what the interpreter would wait for
-        if thread is not threading.current_thread() and not thread.daemon:
-            thread.join()
+    shutdown()  # what Py_FinalizeEx does first
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:
