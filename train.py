@@ -47,12 +47,24 @@ def _figure_command() -> list[str]:
     return [sys.executable, "-c", code]
 
 
-_FIGURE_PROCESS = [_start_figure_process()] if __name__ == "__main__" else []
+class _Started:
+    """The figure process started above, taken once (the first run takes it; later runs start
+    their own). It pickles empty: a launcher that ships the task function to other processes
+    (joblib's) ships no process with it."""
+
+    def __init__(self, proc: "subprocess.Popen | None" = None) -> None:
+        self.proc = proc
+
+    def take(self) -> "subprocess.Popen | None":
+        proc, self.proc = self.proc, None
+        return proc
+
+    def __reduce__(self):
+        return _Started, ()
 
 
-def take_figure_process() -> "subprocess.Popen | None":
-    """The figure process started above, once (the first run takes it; later runs start their own)."""
-    return _FIGURE_PROCESS.pop() if _FIGURE_PROCESS else None
+_FIGURE_PROCESS = _Started(_start_figure_process() if __name__ == "__main__" else None)
+take_figure_process = _FIGURE_PROCESS.take  # torch_aitl.launcher.launch finds it in main's globals
 
 
 import hydra  # noqa: E402
