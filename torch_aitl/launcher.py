@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from .rundir import RunDirLocked, lock_run_dir, write_job_config
 
-__all__ = ["BATCHABLE", "JobSpec", "run_jobs", "batch_key", "launch"]
+__all__ = ["BATCHABLE", "JobSpec", "run_jobs", "batch_key", "compose_once", "launch"]
 
 log = logging.getLogger(__name__)
 
@@ -52,8 +52,11 @@ def _fail(code: int, message: str) -> None:
     sys.exit(code)
 
 
-def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None) -> list[dict]:
+def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_process=None) -> list[dict]:
     """Run the jobs as one program (one job: ``train.py``'s run); returns their summaries.
+
+    ``figure_process``: the figure process ``train.py`` started before it imported torch
+    (:class:`torch_aitl.runner.FigureWorker`), for the program's figures.
 
     Exits (``SystemExit``) with 3 if a run directory is held by another process, 2 for a bad
     config, resume or memory estimate, 1 for any other failure, ``128 + N`` when signal ``N``
@@ -83,12 +86,14 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None) -> list[
                 if not spec.cfg.get("resume"):
                     check_memory(spec.cfg)  # also in run(); here so that a refused run leaves no .hydra/ behind
                     write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
-                summaries = [run(spec.cfg, spec.out_dir, overrides=spec.overrides, started=started)]
+                summaries = [run(spec.cfg, spec.out_dir, overrides=spec.overrides, started=started,
+                                 figure_process=figure_process)]
             else:
                 check_memory([s.cfg for s in specs])
                 for spec in specs:
                     write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
-                summaries = run_many([s.cfg for s in specs], [s.out_dir for s in specs], started=started)
+                summaries = run_many([s.cfg for s in specs], [s.out_dir for s in specs], started=started,
+                                     figure_process=figure_process)
         except (ConfigError, ValueError) as err:
             _fail(2, f"error: {err}")
         except Exception:  # noqa: BLE001 - a sweep must stop here, not go on to the next job
@@ -146,6 +151,36 @@ def _groups(keys: Sequence[str | None]) -> list[list[int]]:
     return list(groups.values())
 
 
+def compose_once(config_loader) -> None:
+    """Let ``config_loader`` compose each sweep job's config once where Hydra composes it twice.
+
+    Hydra's sweeper composes every job of a batch to check that it can
+    (``Sweeper.validate_batch_is_legal``), then the launcher composes the same jobs again, at
+    about 0.1 s a job. After this, the first ``load_sweep_config(master, overrides)`` keeps a copy
+    of what it composed and the next call with the same master config and overrides takes that
+    copy (once), with the master config's resolver cache copied into it again, as a fresh compose
+    would. A config is a function of the files, the master config and the overrides, none of
+    which changes in between.
+    """
+    if getattr(config_loader, "_aitl_compose_once", False):
+        return
+    compose = config_loader.load_sweep_config
+    kept: dict[tuple[int, tuple[str, ...]], DictConfig] = {}
+
+    def load_sweep_config(master_config: DictConfig, sweep_overrides: list[str]) -> DictConfig:
+        key = (id(master_config), tuple(sweep_overrides))
+        cfg = kept.pop(key, None)
+        if cfg is not None:
+            OmegaConf.copy_cache(from_config=master_config, to_config=cfg)
+            return cfg
+        cfg = compose(master_config, sweep_overrides)
+        kept[key] = copy.deepcopy(cfg)  # the caller may change its own
+        return cfg
+
+    config_loader.load_sweep_config = load_sweep_config
+    config_loader._aitl_compose_once = True
+
+
 def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> list:
     """The ``batched`` launcher's ``launch``: Hydra's jobs, batched where they can be."""
     from hydra.core.hydra_config import HydraConfig
@@ -173,16 +208,19 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
             del task["hydra"]
         return task
 
-    def key_of(sweep_cfg: DictConfig) -> str | None:
-        if sweep_cfg.hydra.job.get("chdir"):
-            return None  # jobs that change into their own directory cannot share a process's cwd
-        return batch_key(task_cfg_of(sweep_cfg))
+    task_cfgs = [task_cfg_of(c) for c in sweep_cfgs]  # one copy each: the key, the memory check, the job
 
-    groups = _groups([key_of(c) for c in sweep_cfgs])
+    def key_of(i: int) -> str | None:
+        if sweep_cfgs[i].hydra.job.get("chdir"):
+            return None  # jobs that change into their own directory cannot share a process's cwd
+        return batch_key(task_cfgs[i])
+
+    groups = _groups([key_of(i) for i in range(len(sweep_cfgs))])
     started = getattr(task_function, "__globals__", {}).get("STARTED")
+    take_figure_process = getattr(task_function, "__globals__", {}).get("take_figure_process", lambda: None)
     returns: list = [None] * len(sweep_cfgs)
     for group in groups:
-        tasks = [task_cfg_of(sweep_cfgs[i]) for i in group]
+        tasks = [task_cfgs[i] for i in group]
         if len(group) > 1 and not _fits(tasks):
             group_runs = [[i] for i in group]
         else:
@@ -205,7 +243,7 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
                     cfg.hydra.runtime.output_dir = os.path.abspath(out_dir)
                 HydraConfig.instance().set_config(cfg)
                 ret = JobReturn()
-                ret.cfg = task_cfg_of(cfg)
+                ret.cfg = task_cfgs[i]  # the task config has no hydra node: the output_dir set above is not in it
                 ret.hydra_cfg = copy.deepcopy(HydraConfig.instance().cfg)
                 ret.overrides = list(OmegaConf.to_container(cfg.hydra.overrides.task))
                 ret.working_dir = os.getcwd()
@@ -214,7 +252,8 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
             configure_log(sweep_cfgs[members[0]].hydra.job_logging, config.hydra.verbose)
             for i in members:
                 ctx.callbacks.on_job_start(config=sweep_cfgs[i], task_function=task_function)
-            summaries = run_jobs(specs, started=started)  # exits the sweep with the status of a job that did not finish
+            # Exits the sweep with the status of a job that did not finish.
+            summaries = run_jobs(specs, started=started, figure_process=take_figure_process())
             for i, ret, summary in zip(members, rets, summaries):
                 ret.return_value, ret.status = summary, JobStatus.COMPLETED
                 ret.task_name = JobRuntime.instance().get("name")

@@ -1,7 +1,8 @@
 """Run a configured experiment with its logs: ``metrics.csv``, TensorBoard, figures, checkpoints.
 
 Used by ``train.py`` (which first locks the run directory, :mod:`torch_aitl.rundir`). Rows are
-buffered and written in blocks every ``logging.flush_every`` steps; after each block the files
+buffered and written in blocks every ``logging.flush_every`` steps, at least
+``logging.flush_seconds`` apart (a block a second at most by default); after each block the files
 are synced and a checkpoint is written atomically (write, then rename). The checkpoint records
 what the logs hold at that moment: every row, their count, the byte size and SHA-256 of
 ``metrics.csv``, and TensorBoard's last step. Ctrl-C or SIGTERM lets the current step finish,
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import pickle
 import signal
@@ -31,6 +33,7 @@ from typing import Any, Sequence
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from .config import LoggingConfig
 from .experiment import Experiment, build_experiment, run_batched
 from .records import MetricsLog, TensorBoardLog, format_header, format_rows, tensorboard_last_step
 
@@ -40,7 +43,7 @@ __all__ = ["CHECKPOINT", "RESUME_OVERRIDABLE", "Interrupted", "save_checkpoint",
 CHECKPOINT = "checkpoint.pt"
 FORMAT = 2  # 2: the checkpoint records the logs (rows, size, digest, TensorBoard step)
 # Keys a resume may change: they change how the run is logged, never what it computes.
-RESUME_OVERRIDABLE = ("logging.progress", "logging.figures", "logging.flush_every", "threads")
+RESUME_OVERRIDABLE = ("logging.progress", "logging.figures", "logging.flush_every", "logging.flush_seconds", "threads")
 
 
 class Interrupted(Exception):
@@ -282,7 +285,9 @@ class _Job:
         os.makedirs(out_dir, exist_ok=True)
         self.cfg_yaml = OmegaConf.to_yaml(cfg)
         log_cfg = cfg.get("logging", {}) or {}
-        self.flush_every = max(1, int(log_cfg.get("flush_every", 10)))
+        self.flush_every = max(1, int(log_cfg.get("flush_every", LoggingConfig.flush_every)))
+        self.flush_seconds = float(log_cfg.get("flush_seconds", LoggingConfig.flush_seconds))
+        self.flushed_at = -math.inf  # perf_counter() of the last block: the first block is step 0's
         self.figures = bool(log_cfg.get("figures", True))
         self.csv_path, self.ckpt_path = os.path.join(out_dir, "metrics.csv"), os.path.join(out_dir, CHECKPOINT)
         timing = dict(state.get("timing") or {}) if state else {}
@@ -319,6 +324,11 @@ class _Job:
         for note in notes:
             print(note)
 
+    def due(self) -> bool:
+        """Whether ``logging.flush_seconds`` have passed since the last block (checked every
+        ``logging.flush_every`` steps): a fast run writes a block a second, not every 10 steps."""
+        return time.perf_counter() - self.flushed_at >= self.flush_seconds
+
     def checkpoint(self, *, durable: bool) -> None:
         """Write the buffered rows, sync the logs, then record them in a checkpoint.
 
@@ -338,6 +348,7 @@ class _Job:
                         timing={"wall_seconds": self.wall0 + now - self.started,
                                 "loop_seconds": self.loop0 + now - self.loop_start, "processes": self.processes})
         self.checkpointed = exp.t
+        self.flushed_at = time.perf_counter()
 
     def interrupted(self, signum: int) -> dict[str, Any]:
         self.log.close()
@@ -384,12 +395,15 @@ class _Job:
         return summary
 
 
-def run(cfg: DictConfig, out_dir: str, *, overrides: Sequence[str] = (), started: float | None = None) -> dict[str, Any]:
+def run(cfg: DictConfig, out_dir: str, *, overrides: Sequence[str] = (), started: float | None = None,
+        figure_process: subprocess.Popen | None = None) -> dict[str, Any]:
     """Run (or resume) the experiment of ``cfg`` and write its logs to ``out_dir``; returns the summary.
 
     Args:
         overrides: the command line's overrides (checked against the saved config on resume).
         started: ``time.perf_counter()`` when the process started (default: now), for the wall time.
+        figure_process: a figure process already started (``train.py`` starts one before it imports
+            torch, :class:`FigureWorker`); used if the run draws figures, else let go.
 
     Returns:
         The summary (also ``summary.json``); for an interrupted run ``{"interrupted": True,
@@ -399,27 +413,15 @@ def run(cfg: DictConfig, out_dir: str, *, overrides: Sequence[str] = (), started
         ValueError: a resume that conflicts with the saved run or whose checkpoint is unusable, or
             a run too big for the memory available.
     """
-    return run_many([cfg], [out_dir], overrides=overrides, started=started)[0]
+    return run_many([cfg], [out_dir], overrides=overrides, started=started, figure_process=figure_process)[0]
 
 
-def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: Sequence[str] = (),
-             started: float | None = None) -> list[dict[str, Any]]:
-    """Run several experiments as ONE batched program, each with its own logs in its own directory.
-
-    The experiments share what their configs share (world, target, initial fit:
-    :func:`~torch_aitl.experiment.build_experiments`) and step in lockstep
-    (:func:`~torch_aitl.experiment.run_batched`); every directory gets exactly what :func:`run`
-    alone would write there (the rows are those of the experiment run alone). A signal stops all
-    of them after the current step, each with its logs and a checkpoint, so that each can be
-    resumed alone (``resume=<its dir>``). Only :func:`run` (one config) resumes.
-
-    Returns:
-        one summary per config, as :func:`run`'s (all interrupted, or all finished).
-    """
+def _prepare(cfgs, out_dirs, overrides) -> tuple:
+    """:func:`run_many`'s checks: ``("finished", [summary])`` for a resume of a finished run, else
+    ``("run", cfgs, resume state or None)`` (a resume's config is the saved one)."""
     if len(cfgs) != len(out_dirs) or not cfgs:
         raise ValueError(f"run_many: expected one run directory per config, got {len(cfgs)} configs and "
                          f"{len(out_dirs)} directories")
-    started = time.perf_counter() if started is None else started
     state = None
     if len(cfgs) == 1 and cfgs[0].get("resume"):
         cfg, out_dir = cfgs[0], out_dirs[0]
@@ -430,13 +432,43 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
         if os.path.exists(os.path.join(out_dir, "summary.json")) and int(state["step"]) >= int(cfg.steps):
             print(f"resume: the run in {out_dir} already finished ({cfg.steps} steps); nothing to do")
             with open(os.path.join(out_dir, "summary.json")) as f:
-                return [json.load(f)]
+                return "finished", [json.load(f)]
         cfgs = [cfg]
     elif any(c.get("resume") for c in cfgs):
         raise ValueError("run_many: a resume continues one run; resume the runs one at a time")
     check_memory(cfgs)
+    return "run", cfgs, state
+
+
+def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: Sequence[str] = (),
+             started: float | None = None, figure_process: subprocess.Popen | None = None) -> list[dict[str, Any]]:
+    """Run several experiments as ONE batched program, each with its own logs in its own directory.
+
+    The experiments share what their configs share (world, target, initial fit:
+    :func:`~torch_aitl.experiment.build_experiments`) and step in lockstep
+    (:func:`~torch_aitl.experiment.run_batched`); every directory gets exactly what :func:`run`
+    alone would write there (the rows are those of the experiment run alone). A signal stops all
+    of them after the current step, each with its logs and a checkpoint, so that each can be
+    resumed alone (``resume=<its dir>``). Only :func:`run` (one config) resumes. ``figure_process``:
+    as for :func:`run`.
+
+    Returns:
+        one summary per config, as :func:`run`'s (all interrupted, or all finished).
+    """
+    try:
+        prepared = _prepare(cfgs, out_dirs, overrides)
+    except BaseException:
+        FigureWorker.let_go(figure_process)
+        raise
+    if prepared[0] == "finished":
+        FigureWorker.let_go(figure_process)
+        return prepared[1]
+    _, cfgs, state = prepared
+    started = time.perf_counter() if started is None else started
     figures = any(bool((c.get("logging", {}) or {}).get("figures", True)) for c in cfgs)
-    worker = FigureWorker() if figures else None  # imports matplotlib meanwhile
+    if not figures:
+        FigureWorker.let_go(figure_process)
+    worker = FigureWorker(figure_process) if figures else None  # imports matplotlib meanwhile
     try:
         return _run_many(cfgs, out_dirs, state, started, worker)
     finally:
@@ -475,7 +507,7 @@ def _run_many(cfgs, out_dirs, state, started, worker) -> list[dict[str, Any]]:
             exp = job.exp
             job.log.add(t, row)
             # Checkpoints are written only here, between steps, where learner, teacher and logs agree.
-            if t % job.flush_every == 0 or stop or t == exp.steps:
+            if stop or t == exp.steps or (t % job.flush_every == 0 and job.due()):
                 job.checkpoint(durable=bool(stop) or t == exp.steps)
             # The loop reports the experiments of a step in order: after the last one every job
             # stands at step t, the only place where all of them can stop together.
@@ -521,18 +553,11 @@ def _run_many(cfgs, out_dirs, state, started, worker) -> list[dict[str, Any]]:
         return [job.interrupted(stop["signal"]) for job in jobs]
     requests = [_figure_requests(job.out_dir, job.exp, job.log) if job.figures else [] for job in jobs]
     flat = [r for rs in requests for r in rs]
-    # A sweep's many figures: the helper draws half and this process the other half, one per core.
-    split = (len(flat) + 1) // 2 if len(flat) > 2 else len(flat)
-    if worker is not None:
-        worker.submit(flat[:split])
+    if worker is not None:  # it draws them on every core (plots.draw_all) while this process waits
+        worker.submit(flat)
     for job in jobs:  # while the figures are drawn
         job.outcome()
-    here = []
-    if split < len(flat):
-        from .plots import draw
-
-        here = [draw(r) for r in flat[split:]]
-    sizes = iter((worker.result() if worker is not None else []) + here)
+    sizes = iter(worker.result() if worker is not None else [])
     return [job.finish(loop_seconds, (rs, [next(sizes) for _ in rs]) if job.figures else None)
             for job, rs in zip(jobs, requests)]
 
@@ -561,17 +586,45 @@ class FigureWorker:
     process, a crash, an error), :meth:`draw` draws in this process instead.
     """
 
-    def __init__(self) -> None:
-        self.requests: list[dict[str, Any]] = []
-        plots = os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py")
+    #: Environment of the process: one thread each (it forks to draw on several cores, and BLAS
+    #: threads and fork do not mix).
+    ENV = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+
+    @staticmethod
+    def command(plots: str | None = None) -> list[str]:
+        """The process's command line (``plots``: the path of ``torch_aitl/plots.py``, this package's
+        by default). ``train.py`` starts the same command before it imports torch."""
+        plots = plots or os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py")
         # No script directory on sys.path: torch_aitl/io.py must not shadow the standard library's io.
         code = ("import sys; sys.path[:] = [p for p in sys.path if p not in ('', '.')]; import runpy; "
                 f"runpy.run_path({plots!r})['serve']()")
+        return [sys.executable, "-c", code]
+
+    def __init__(self, started: subprocess.Popen | None = None) -> None:
+        """Start the process, or adopt ``started`` (``train.py``'s, started before torch was imported)
+        if it runs :meth:`command` and is still alive (else it is let go and a new one starts)."""
+        self.requests: list[dict[str, Any]] = []
+        if started is not None and started.args == self.command() and started.poll() is None:
+            self.proc = started
+            return
+        if started is not None:
+            FigureWorker.let_go(started)
         try:
-            self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=subprocess.DEVNULL, start_new_session=True)
+            self.proc = subprocess.Popen(self.command(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         stderr=subprocess.DEVNULL, start_new_session=True,
+                                         env={**os.environ, **self.ENV})
         except OSError:
             self.proc = None
+
+    @staticmethod
+    def let_go(proc: subprocess.Popen | None) -> None:
+        """End a process that will get no requests, without waiting for it (it exits at the end of its input)."""
+        if proc is not None:
+            for stream in (proc.stdin, proc.stdout):
+                try:
+                    stream.close()
+                except Exception:  # noqa: BLE001
+                    pass
 
     def submit(self, requests: list[dict[str, Any]]) -> None:
         """Hand the requests over (the process draws while this one writes the summaries)."""
