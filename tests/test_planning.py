@@ -339,7 +339,7 @@ def test_newton_matches_value_iteration_at_gamma_099(linear, state_action):
     r = torch.randn(3, 8, 3, generator=g) if state_action else torch.randn(3, 8, generator=g)
     ref = soft_value_iteration(mdp, r, state_action=state_action, method="vi", tol=1e-15, max_iter=10**5)
     res = soft_value_iteration(mdp, r, state_action=state_action, linear_method=linear)
-    assert res.iterations < 50 < ref.iterations
+    assert 10 * res.iterations < ref.iterations  # backups, the sweeps between Newton steps included
     assert float((res.V - ref.V).abs().max() / ref.V.abs().max()) < 1e-10
     torch.testing.assert_close(res.policy, ref.policy, rtol=0, atol=1e-10)
     for b in range(3):  # batched == one at a time

@@ -290,17 +290,88 @@ class _Factor:
         self.lu, self.q, self.shape = lu, q, lu.shape
         self.nbytes = 12 * int(lu.nnz)  # values and row indices of L + U
 
+    def _solve(self, b: np.ndarray, trans: str) -> np.ndarray:
+        # SuperLU's solve of several right-hand sides at once is several times slower than
+        # one column at a time (measured at 10^4 states: 16 ms for 8 columns, 0.6 ms for one).
+        if b.ndim == 1 or b.shape[1] == 1:
+            return self.lu.solve(b, trans=trans)
+        out = np.empty_like(b, order="F")
+        for j in range(b.shape[1]):
+            out[:, j] = self.lu.solve(np.ascontiguousarray(b[:, j]), trans=trans)
+        return out
+
     def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
         if self.q is None:
-            return self.lu.solve(b, trans=trans)
+            return self._solve(b, trans)
         # B = A[q][:, q] (and B^T = A^T[q][:, q]): A x = b  <=>  B x[q] = b[q].
         x = np.empty_like(b)
-        x[self.q] = self.lu.solve(np.asfortranarray(b[self.q]), trans=trans)
+        x[self.q] = self._solve(np.asfortranarray(b[self.q]), trans)
         return x
 
 
-def _factor(mdp: TabularMDP, spla, A) -> _Factor:
-    """SuperLU factorisation of ``A = I - gamma P_pi`` (CSC), ordered for its near-symmetric pattern.
+class _Assembly:
+    """Index maps that assemble ``A = I - gamma P_pi`` from :func:`policy_matrix_values` (per MDP).
+
+    ``csr``: ``A`` in CSR (rows sorted, the diagonal always stored); with an order ``q``, also the
+    CSC structure of ``A[q][:, q]`` and where each of ``A``'s stored entries goes in it, so a
+    policy's matrix is two scatters instead of sparse arithmetic, a conversion and a permutation.
+    """
+
+    def __init__(self, pat: Pattern, q: np.ndarray | None):
+        import scipy.sparse as sp
+
+        S = pat.S
+        crow, col = pat.crow.numpy(), pat.col.numpy()
+        rows = np.repeat(np.arange(S), np.diff(crow))
+        # A's entries: the pattern's (value -gamma P) then the diagonal (value 1), summed.
+        r_all = np.concatenate([rows, np.arange(S)])
+        c_all = np.concatenate([col, np.arange(S)])
+        key = r_all.astype(np.int64) * S + c_all
+        uniq, where = np.unique(key, return_inverse=True)  # CSR order of A
+        self.S, self.nnz = S, uniq.size
+        self.p_slot, self.d_slot = where[: col.size], where[col.size:]
+        ar, ac = uniq // S, uniq % S
+        self.indptr = np.concatenate([[0], np.bincount(ar, minlength=S).cumsum()]).astype(np.int32)
+        self.indices = ac.astype(np.int32)
+        self.q = q
+        if q is not None:
+            inv = np.empty(S, dtype=np.int64)
+            inv[q] = np.arange(S)  # A[q][:, q][i, j] = A[q[i], q[j]]: entry (r, c) -> (inv[r], inv[c])
+            pr, pc = inv[ar], inv[ac]
+            order = np.lexsort((pr, pc))  # CSC: by column, then row
+            self.perm_slot = np.empty(uniq.size, dtype=np.int64)
+            self.perm_slot[order] = np.arange(uniq.size)
+            self.perm_indptr = np.concatenate([[0], np.bincount(pc, minlength=S).cumsum()]).astype(np.int32)
+            self.perm_indices = pr[order].astype(np.int32)
+        self._sp = sp
+
+    def data(self, vals: np.ndarray, gamma: float) -> np.ndarray:
+        data = np.zeros(self.nnz)
+        data[self.p_slot] = -gamma * vals
+        data[self.d_slot] += 1.0
+        return data
+
+    def csr(self, data: np.ndarray):
+        return self._sp.csr_matrix((data, self.indices, self.indptr), shape=(self.S, self.S))
+
+    def permuted_csc(self, data: np.ndarray):
+        out = np.empty_like(data)
+        out[self.perm_slot] = data
+        return self._sp.csc_matrix((out, self.perm_indices, self.perm_indptr), shape=(self.S, self.S))
+
+
+def _assembly(mdp: TabularMDP, pat: Pattern) -> _Assembly:
+    """The cached :class:`_Assembly` of ``mdp`` (rebuilt once the factorisation order is known)."""
+    q = mdp.__dict__.get("_lu_order")
+    asm = mdp.__dict__.get("_lu_assembly")
+    if asm is None or asm.S != pat.S or (asm.q is None) != (q is None):
+        asm = _Assembly(pat, q)
+        mdp.__dict__["_lu_assembly"] = asm
+    return asm
+
+
+def _factor(mdp: TabularMDP, spla, asm: _Assembly, data: np.ndarray) -> _Factor:
+    """SuperLU factorisation of ``A = I - gamma P_pi`` (``data`` in ``asm``'s CSR order), ordered for its near-symmetric pattern.
 
     ``A`` is strictly row diagonally dominant (``gamma < 1``), so elimination in the diagonal
     order is stable without pivoting (growth factor at most 2): ``diag_pivot_thresh=0`` keeps
@@ -313,12 +384,11 @@ def _factor(mdp: TabularMDP, spla, A) -> _Factor:
     which skips the ordering (a quarter of the factor time at 10^4 states).
     """
     opts = dict(diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
-    q = mdp.__dict__.get("_lu_order")
-    if q is None or q.shape[0] != A.shape[0]:
-        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **opts)
+    if asm.q is None:
+        lu = spla.splu(asm.csr(data).tocsc(), permc_spec="MMD_AT_PLUS_A", **opts)
         mdp.__dict__["_lu_order"] = np.argsort(lu.perm_c)
         return _Factor(lu, None)
-    return _Factor(spla.splu(A[q][:, q].tocsc(), permc_spec="NATURAL", **opts), q)
+    return _Factor(spla.splu(asm.permuted_csc(data), permc_spec="NATURAL", **opts), asm.q)
 
 
 def splu(
@@ -341,22 +411,21 @@ def splu(
     Returns:
         ``X (B, S, C)``.
     """
-    import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
     if rhs.device.type != "cpu":
         raise ValueError(f"method='splu': runs on CPU tensors only, got device {rhs.device}; use 'gmres'")
     pat = pattern(mdp)
     S = pat.S
-    crow, col = pat.crow.numpy(), pat.col.numpy()
-    eye = sp.identity(S, dtype=np.float64, format="csr")
     vals = values.detach().to(torch.float64).numpy()
     b = rhs.detach().to(torch.float64).numpy()
     out = np.empty_like(b)
     cache = mdp.__dict__.setdefault("_lu_cache", {})
     trans = "T" if transposed else "N"
     for i in range(vals.shape[0]):  # one factorisation per policy is the unit of work
-        A = (eye - mdp.gamma * sp.csr_matrix((vals[i], col, crow), shape=(S, S))).tocsr()
+        asm = _assembly(mdp, pat)
+        data = asm.data(vals[i], mdp.gamma)
+        A = asm.csr(data)
         op = A.T if transposed else A
         bi = np.asfortranarray(b[i])  # SuperLU solves column-major right-hand sides in place
         bnorm = np.maximum(np.linalg.norm(bi, axis=0), np.finfo(np.float64).tiny)
@@ -381,7 +450,7 @@ def splu(
             if not res <= tol:
                 x = None
         if x is None:
-            lu = _factor(mdp, spla, A.tocsc())
+            lu = _factor(mdp, spla, asm, data)
             cache.pop(i, None)
             # Bound what is kept by count and by memory (10^6 grid states: ~1 GB a factorisation).
             while cache and (len(cache) >= LU_CACHE or sum(f.nbytes for f in cache.values()) + lu.nbytes > LU_CACHE_BYTES):

@@ -35,6 +35,8 @@ solution instead (imitation's ``mce_partition_fh``).
 
 from __future__ import annotations
 
+import math
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -110,6 +112,83 @@ WARM_SWEEPS = 10
 MAX_NEWTON = 50
 #: Krylov steps allowed per inner linear solve of a Newton step.
 INNER_MAX_ITER = 3000
+#: Between Newton steps, value-iteration sweeps run in chunks of this many (one host
+#: synchronisation per chunk, for the residual test).
+SWEEP_CHUNK = 10
+#: A sweep phase goes on while each chunk cuts the Bellman residual by at least this factor
+#: (right after a Newton step the sweeps correct the policy fast; once they slow to
+#: value iteration's rate ``gamma^SWEEP_CHUNK`` a Newton step is cheaper).
+SWEEP_RATIO = 0.5
+#: Chunks allowed in one sweep phase.
+MAX_SWEEP_CHUNKS = 50
+#: Sweeps run only while the Newton step could be large: while ``max |B(V) - V| / (1 - gamma)``
+#: (a bound on that step, in units of the soft-max temperature) is above this. Below it a step
+#: changes the policy little, Newton converges quadratically and its linear solves reuse the
+#: last factorisation.
+NEWTON_RANGE = 0.1
+#: MDPs with fewer states run no sweeps: there a Newton step's (dense) solve costs a few backups
+#: (measured on gridworlds at gamma 0.99, docs/solvers.md: sweeps lose at 144 states, tie at 196, win at 256).
+SWEEP_MIN_STATES = 200
+
+
+def _transitions_action_major(mdp: TabularMDP) -> Tensor:
+    """``T`` of the sparse form as a CSR matrix ``(A S, S)``, row ``a S + s`` (cached on the MDP)."""
+    T = mdp.__dict__.get("_T_action_major")
+    if T is None:
+        S, A = mdp.num_states, mdp.num_actions
+        K = mdp.next_states.shape[-1]
+        rows = torch.arange(A * S, device=mdp.device).view(A, S, 1).expand(A, S, K)
+        cols = mdp.next_states.permute(1, 0, 2)
+        vals = mdp.next_probs.permute(1, 0, 2)
+        keep = vals > 0
+        with warnings.catch_warnings():  # "sparse CSR support is in beta": it is the layout we need
+            warnings.simplefilter("ignore", UserWarning)
+            T = torch.sparse_coo_tensor(torch.stack([rows[keep], cols[keep]]), vals[keep], (A * S, S),
+                                        check_invariants=False).coalesce().to_sparse_csr()
+        mdp.__dict__["_T_action_major"] = T
+    return T
+
+
+class _Backups:
+    """Soft Bellman backups of ``V (S, B)`` (state-major, the batch innermost) for ``r_sa (..., S, A)``.
+
+    On the sparse form without autograd one backup is one sparse product with the action-major
+    ``T`` and a logsumexp over the leading action axis (several times faster than
+    :func:`soft_bellman_backup`'s reduction over a trailing axis of a few actions); otherwise it is
+    :func:`soft_bellman_backup` itself (differentiable, for ``grad="unroll"``).
+    """
+
+    def __init__(self, mdp: TabularMDP, r_sa: Tensor):
+        S, A = mdp.num_states, mdp.num_actions
+        self.mdp, self.batch = mdp, r_sa.shape[:-2]
+        self.fast = mdp.is_sparse and not (torch.is_grad_enabled() and r_sa.requires_grad)
+        if self.fast:
+            self.T = _transitions_action_major(mdp)
+            if r_sa.stride(-1) == 0:  # a state reward broadcast over actions
+                self.r = r_sa[..., 0].reshape(-1, S).T.unsqueeze(0)  # (1, S, B)
+            else:
+                self.r = r_sa.reshape(-1, S, A).permute(2, 1, 0).contiguous()  # (A, S, B)
+            self.live = mdp.nonterminal.unsqueeze(-1)  # (S, 1)
+        else:
+            self.r = r_sa.reshape(-1, S, A)
+
+    def __call__(self, V: Tensor):
+        """``(policy, B(V))``: ``B(V) (S, B)`` and a function giving the policy ``(B, S, A)`` of its ``Q``."""
+        mdp = self.mdp
+        if not self.fast:
+            Q, BV = soft_bellman_backup(mdp, self.r, V.T)
+            return (lambda: torch.softmax(Q, dim=-1)), BV.T
+        A, S = mdp.num_actions, mdp.num_states
+        Q = torch.add(self.r, (self.T @ V).view(A, S, -1), alpha=mdp.gamma)  # (A, S, B)
+        m = Q.amax(0)
+        lse = m + (Q - m).exp_().sum(0).log_()
+        return (lambda: (Q - lse).exp_().permute(2, 1, 0)), lse * self.live
+
+    def to_state_major(self, V: Tensor) -> Tensor:
+        return V.reshape(-1, self.mdp.num_states).T
+
+    def from_state_major(self, V: Tensor) -> Tensor:
+        return V.T.reshape(*self.batch, self.mdp.num_states)
 
 
 def _fixed_point(
@@ -168,39 +247,65 @@ def _soft_policy_iteration(
     linear = choose_method(mdp, linear_method)
     if linear == "iterative":  # a Neumann series inside Newton would be value iteration again
         linear = "gmres"
-    backups = 0
+    backup = _Backups(mdp, r_sa)
+    B = math.prod(r_sa.shape[:-2])
     if init is not None:
-        V = init
+        V = backup.to_state_major(init)
     else:
-        V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
+        V = torch.zeros(mdp.num_states, B, dtype=r_sa.dtype, device=r_sa.device)
+    backups = 0
     for _ in range(0 if init is not None else min(WARM_SWEEPS, max_iter)):
-        _, V = soft_bellman_backup(mdp, r_sa, V)
+        _, V = backup(V)
         backups += 1
     res = float("inf")
-    for step in range(MAX_NEWTON + 1):
-        Q, BV = soft_bellman_backup(mdp, r_sa, V)
-        backups += 1
-        F = BV - V
+
+    def residual(F: Tensor, V: Tensor) -> tuple[float, float]:  # one host synchronisation
         with torch.no_grad():
-            scale = V.abs().amax().clamp_min(1.0)
-            res = float(F.abs().amax() / scale)
-        if res <= tol and (step > 0 or not unroll):
-            return V, backups
+            big, scale = torch.stack([F.abs().amax(), V.abs().amax().clamp_min(1.0)]).tolist()
+        return big / scale, big
+
+    far = NEWTON_RANGE * (1 - mdp.gamma)  # absolute residual above which sweeps run
+    sweeps = mdp.num_states >= SWEEP_MIN_STATES
+
+    for step in range(MAX_NEWTON + 1):
+        policy, BV = backup(V)
+        backups += 1
+        res, absres = residual(BV - V, V)
+        swept = sweeps and step > 0 and absres > far and res > tol and backups < max_iter
+        if swept:
+            # Value-iteration sweeps from the last policy's value: they correct the policy where
+            # it is far from optimal, fast at first; they stop once they slow down (then a
+            # Newton step is cheaper) or reach Newton's quadratic range.
+            for _ in range(MAX_SWEEP_CHUNKS):
+                n = min(SWEEP_CHUNK, max_iter - backups)
+                prev = res
+                for k in range(n):
+                    V = BV
+                    policy, BV = backup(V)
+                    backups += 1
+                res, absres = residual(BV - V, V)
+                if n < SWEEP_CHUNK or absres <= far or res > SWEEP_RATIO * prev:
+                    break
+        # Unrolled, the last update must be a Newton step: its derivative is the implicit one up
+        # to O(residual) whatever came before, while sweeps only shrink a derivative's error by gamma.
+        if res <= tol and (not unroll or (step > 0 and not swept)):
+            return backup.from_state_major(V), backups
         if step == MAX_NEWTON or backups >= max_iter:
             break
         # Inexact Newton: a relative residual of about the current one keeps the convergence
         # quadratic; the floor stays above what the Krylov solver can reach in floating point.
-        eta = min(0.1, max(res, 1e-13))
-        pi = torch.softmax(Q, dim=-1)
-        delta = solve_forward(mdp, pi, F.unsqueeze(-1), method=linear, tol=eta, max_iter=INNER_MAX_ITER,
-                              on_nonconvergence="ignore")
-        V = V + delta.squeeze(-1)
+        # Unrolled, the solve's backward (the same solver, same tolerance) carries the gradient:
+        # tight solves keep it exact.
+        eta = max(min(tol, 0.1), 1e-13) if unroll else min(0.1, max(res, 1e-13))
+        delta = solve_forward(mdp, policy(), (BV - V).T.unsqueeze(-1), method=linear, tol=eta,
+                              max_iter=INNER_MAX_ITER, on_nonconvergence="ignore")
+        V = V + delta.squeeze(-1).T
     _report(
         f"soft policy iteration did not converge: relative residual {res:.3g} > tol={tol} after {step} Newton "
         f"steps ({linear} linear solves) and {backups} Bellman backups (max_iter={max_iter}); raise max_iter or tol",
         on_nonconvergence,
     )
-    return V, backups
+    return backup.from_state_major(V), backups
 
 
 def _exact_soft_values(mdp: TabularMDP, r_sa: Tensor, depth: int) -> Tensor:
