@@ -391,6 +391,60 @@ def _factor(mdp: TabularMDP, spla, asm: _Assembly, data: np.ndarray) -> _Factor:
     return _Factor(spla.splu(asm.permuted_csc(data), permc_spec="NATURAL", **opts), asm.q)
 
 
+def _preconditioned_gmres(op, solve, b: np.ndarray, bnorm: np.ndarray, tol: float, max_steps: int):
+    """GMRES for ``op x = b`` (``b (S, C)``, every column its own Krylov space) right-preconditioned
+    by ``solve`` (a kept factorisation of a nearby matrix), from ``x = solve(b)``.
+
+    Returns ``(x, worst relative residual)``; gives up (returns what it has) when the residual
+    does not shrink fast enough to reach ``tol`` within ``max_steps`` preconditioned steps, the
+    point where a new factorisation is cheaper. At a policy close to the factorised one this is
+    iterative refinement (one step per digit group); where refinement would stall or diverge
+    (the policy moved too far) the Krylov space still converges in a few steps.
+    """
+    x = solve(b)
+    r = b - op @ x
+    beta = np.linalg.norm(r, axis=0)  # (C,)
+    res0 = float((beta / bnorm).max())
+    if res0 <= tol or max_steps < 1:
+        return x, res0
+    S, C = b.shape
+    tiny = np.finfo(np.float64).tiny
+    Vb = np.zeros((max_steps + 1, S, C))
+    Z = np.zeros((max_steps, S, C))
+    H = np.zeros((C, max_steps + 1, max_steps))
+    Vb[0] = r / np.maximum(beta, tiny)
+    res = res0
+    for j in range(max_steps):
+        Z[j] = solve(np.asfortranarray(Vb[j]))
+        w = op @ Z[j]
+        for _ in range(2):  # classical Gram-Schmidt twice
+            h = np.einsum("ksc,sc->ck", Vb[: j + 1], w)  # (C, j + 1)
+            w = w - np.einsum("ksc,ck->sc", Vb[: j + 1], h)
+            H[:, : j + 1, j] += h
+        hn = np.linalg.norm(w, axis=0)
+        H[:, j + 1, j] = hn
+        Vb[j + 1] = w / np.where(hn > tiny, hn, 1.0)
+        # Least squares per column: min || beta e1 - H y ||.
+        k = j + 1
+        e1 = np.zeros((C, k + 1))
+        e1[:, 0] = beta
+        y = np.stack([np.linalg.lstsq(H[c, : k + 1, :k], e1[c], rcond=None)[0] for c in range(C)])  # (C, k)
+        resid = np.linalg.norm(e1[:, :, None] - H[:, : k + 1, :k] @ y[:, :, None], axis=(1, 2))
+        new = float((resid / bnorm).max())
+        if new <= tol or j == max_steps - 1:
+            res = new
+            break
+        # Rate so far: give up when it predicts more steps than are left.
+        rate = (new / res0) ** (1.0 / k)
+        if not rate < 1 or math.log(tol / new) / math.log(max(rate, tiny)) > max_steps - k:
+            res = new
+            break
+        res = new
+    x = x + np.einsum("ksc,ck->sc", Z[:k], y)
+    res = float((np.linalg.norm(b - op @ x, axis=0) / bnorm).max())  # the true residual
+    return x, res
+
+
 def splu(
     mdp: TabularMDP, values: Tensor, rhs: Tensor, *, transposed: bool = False, tol: float = 0.0
 ) -> Tensor:
@@ -431,22 +485,7 @@ def splu(
         bnorm = np.maximum(np.linalg.norm(bi, axis=0), np.finfo(np.float64).tiny)
         x, lu = None, cache.get(i)
         if lu is not None and tol > 0 and lu.shape == (S, S):
-            x = lu.solve(bi, trans=trans)
-            res = float((np.linalg.norm(bi - op @ x, axis=0) / bnorm).max())
-            left = MAX_REFINE
-            for _ in range(MAX_REFINE):
-                if res <= tol:
-                    break
-                r = bi - op @ x
-                x = x + lu.solve(np.asfortranarray(r), trans=trans)
-                new = float((np.linalg.norm(bi - op @ x, axis=0) / bnorm).max())
-                left -= 1
-                # Give up early when the rate reached predicts more steps than are left: a new
-                # factorisation is then cheaper than the refinement still to come.
-                slow = not new < 0.5 * res or (new > tol and math.log(tol / new) / math.log(new / res) > left)
-                res = new
-                if slow:
-                    break
+            x, res = _preconditioned_gmres(op, lambda v: lu.solve(v, trans=trans), bi, bnorm, tol, MAX_REFINE)
             if not res <= tol:
                 x = None
         if x is None:

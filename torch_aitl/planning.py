@@ -129,6 +129,7 @@ NEWTON_RANGE = 0.1
 #: MDPs with fewer states run no sweeps: there a Newton step's (dense) solve costs a few backups
 #: (measured on gridworlds at gamma 0.99, docs/solvers.md: sweeps lose at 144 states, tie at 196, win at 256).
 SWEEP_MIN_STATES = 200
+ETA_SCALE = 1.0
 
 
 def _transitions_action_major(mdp: TabularMDP) -> Tensor:
@@ -149,6 +150,18 @@ def _transitions_action_major(mdp: TabularMDP) -> Tensor:
     return T
 
 
+def _scipy_csr(mdp: TabularMDP):
+    """:func:`_transitions_action_major` as a scipy CSR matrix sharing its memory (cached; CPU)."""
+    M = mdp.__dict__.get("_T_action_major_scipy")
+    if M is None:
+        import scipy.sparse as sp
+
+        T = _transitions_action_major(mdp)
+        M = sp.csr_matrix((T.values().numpy(), T.col_indices().numpy(), T.crow_indices().numpy()), shape=tuple(T.shape))
+        mdp.__dict__["_T_action_major_scipy"] = M
+    return M
+
+
 class _Backups:
     """Soft Bellman backups of ``V (S, B)`` (state-major, the batch innermost) for ``r_sa (..., S, A)``.
 
@@ -164,6 +177,7 @@ class _Backups:
         self.fast = mdp.is_sparse and not (torch.is_grad_enabled() and r_sa.requires_grad)
         if self.fast:
             self.T = _transitions_action_major(mdp)
+            self.scipy = _scipy_csr(mdp) if mdp.device.type == "cpu" else None
             if r_sa.stride(-1) == 0:  # a state reward broadcast over actions
                 self.r = r_sa[..., 0].reshape(-1, S).T.unsqueeze(0)  # (1, S, B)
             else:
@@ -179,10 +193,20 @@ class _Backups:
             Q, BV = soft_bellman_backup(mdp, self.r, V.T)
             return (lambda: torch.softmax(Q, dim=-1)), BV.T
         A, S = mdp.num_actions, mdp.num_states
-        Q = torch.add(self.r, (self.T @ V).view(A, S, -1), alpha=mdp.gamma)  # (A, S, B)
-        m = Q.amax(0)
-        lse = m + (Q - m).exp_().sum(0).log_()
-        return (lambda: (Q - lse).exp_().permute(2, 1, 0)), lse * self.live
+        E = torch.add(self.r, self._expect(V).view(A, S, -1), alpha=mdp.gamma)  # Q (A, S, B)
+        m = E.amax(0)
+        E.sub_(m).exp_()  # exp(Q - max_a Q)
+        z = E.sum(0)
+        V_new = z.log().add_(m).mul_(self.live)
+        return (lambda: (E / z).permute(2, 1, 0)), V_new
+
+    def _expect(self, V: Tensor) -> Tensor:
+        """``T V``: ``(A S, B)`` for ``V (S, B)``."""
+        if self.scipy is not None:  # CPU: scipy's CSR product is ~2x torch's at these sizes
+            return torch.from_numpy(self.scipy @ V.numpy())
+        if V.shape[1] == 1:
+            return torch.mv(self.T, V.view(-1)).unsqueeze(-1)
+        return self.T @ V
 
     def to_state_major(self, V: Tensor) -> Tensor:
         return V.reshape(-1, self.mdp.num_states).T
@@ -296,7 +320,7 @@ def _soft_policy_iteration(
         # quadratic; the floor stays above what the Krylov solver can reach in floating point.
         # Unrolled, the solve's backward (the same solver, same tolerance) carries the gradient:
         # tight solves keep it exact.
-        eta = max(min(tol, 0.1), 1e-13) if unroll else min(0.1, max(res, 1e-13))
+        eta = max(min(tol, 0.1), 1e-13) if unroll else min(0.1, max(ETA_SCALE * res, 1e-13))
         delta = solve_forward(mdp, policy(), (BV - V).T.unsqueeze(-1), method=linear, tol=eta,
                               max_iter=INNER_MAX_ITER, on_nonconvergence="ignore")
         V = V + delta.squeeze(-1).T
