@@ -162,3 +162,73 @@ def test_splu_factorisations_after_the_first_reuse_its_order_and_stay_exact():
             A = torch.eye(S, dtype=pi.dtype) - mdp.gamma * mdp.policy_matrix(pi[b])
             ref = torch.linalg.solve(A.T if transposed else A, rhs[b])
             assert rel_err(X[b], ref) < 1e-12
+
+
+def test_kept_factorisation_preconditions_gmres_in_fewer_solves_than_refinement():
+    import math
+
+    import numpy as np
+
+    mdp = make_gridworld(7, gamma=0.99, seed=3).mdp
+    g = torch.Generator().manual_seed(13)
+    logits = torch.randn(1, mdp.num_states, 5, generator=g)
+    rhs = torch.randn(1, mdp.num_states, 1, generator=g)
+    linsolve.splu(mdp, linsolve.policy_matrix_values(mdp, torch.softmax(logits, -1)), rhs, tol=1e-12)
+    kept = mdp.__dict__["_lu_cache"][0]
+    pi = torch.softmax(logits + 0.5 * torch.randn(logits.shape, generator=torch.Generator().manual_seed(50)), -1)
+    A = torch.eye(mdp.num_states, dtype=pi.dtype) - mdp.gamma * mdp.policy_matrix(pi[0])
+    # Refinement with the kept factorisation shrinks the residual by ~2x a step: 1e-6 would take ~20.
+    b = rhs[0].numpy()
+    r1 = b - A.numpy() @ kept.solve(np.asfortranarray(b))
+    r2 = r1 - A.numpy() @ kept.solve(np.asfortranarray(r1))
+    rate = np.linalg.norm(r2) / np.linalg.norm(r1)
+    assert rate > 0.45
+    solves = []
+    inner = kept._solve
+    kept._solve = lambda v, trans: solves.append(1) or inner(v, trans)
+    # GMRES preconditioned by it meets the tolerance in far fewer solves, without a new factorisation.
+    X = linsolve.splu(mdp, linsolve.policy_matrix_values(mdp, pi), rhs, tol=1e-6)
+    assert mdp.__dict__["_lu_cache"][0] is kept
+    assert len(solves) < 0.75 * math.log(1e-6) / math.log(rate)
+    assert float(torch.linalg.vector_norm(rhs[0] - A @ X[0]) / torch.linalg.vector_norm(rhs[0])) <= 1e-6
+    # A tolerance it cannot reach within REUSE_SOLVES column solves: a new factorisation, exact.
+    X = linsolve.splu(mdp, linsolve.policy_matrix_values(mdp, pi), rhs, tol=1e-12)
+    assert mdp.__dict__["_lu_cache"][0] is not kept
+    assert rel_err(X[0], torch.linalg.solve(A, rhs[0])) < 1e-12
+
+
+@pytest.mark.parametrize("ordered", [False, True])
+def test_assembled_matrix_is_i_minus_gamma_p_pi(ordered):
+    import numpy as np
+
+    mdp = make_gridworld(6, gamma=0.95, goals=[(0, 0)], walls=[(2, 2), (2, 3)], seed=1).mdp
+    S = mdp.num_states
+    pi = torch.softmax(torch.randn(S, 5, generator=torch.Generator().manual_seed(22)), -1)
+    want = (torch.eye(S, dtype=pi.dtype) - mdp.gamma * mdp.policy_matrix(pi)).numpy()
+    mdp.__dict__.pop("_lu_order", None)
+    if ordered:  # the first factorisation finds the order; later matrices are assembled permuted
+        linsolve.splu(mdp, linsolve.policy_matrix_values(mdp, pi[None]), torch.ones(1, S, 1))
+    asm = linsolve._assembly(mdp, linsolve.pattern(mdp))
+    data = asm.data(linsolve.policy_matrix_values(mdp, pi[None])[0].numpy(), mdp.gamma)
+    np.testing.assert_array_equal(asm.csr(data).toarray(), want)
+    if ordered:
+        q = mdp.__dict__["_lu_order"]
+        assert sorted(q.tolist()) == list(range(S)) and asm.q is q
+        np.testing.assert_array_equal(asm.permuted_csc(data).toarray(), want[q][:, q])
+    else:
+        assert asm.q is None
+
+
+def test_factor_solves_column_by_column_as_one_block():
+    import numpy as np
+
+    mdp = make_gridworld(6, gamma=0.99, seed=2).mdp
+    S = mdp.num_states
+    pi = torch.softmax(torch.randn(1, S, 5, generator=torch.Generator().manual_seed(23)), -1)
+    linsolve.splu(mdp, linsolve.policy_matrix_values(mdp, pi), torch.ones(1, S, 1))
+    lu = mdp.__dict__["_lu_cache"][0]
+    B = np.asfortranarray(np.random.default_rng(0).standard_normal((S, 5)))
+    for trans in ("N", "T"):
+        block = lu.lu.solve(B[lu.q] if lu.q is not None else B, trans=trans)
+        cols = lu._solve(np.asfortranarray(B[lu.q] if lu.q is not None else B), trans)
+        np.testing.assert_allclose(cols, block, rtol=1e-13, atol=1e-13)

@@ -390,3 +390,135 @@ def test_init_bad_values_are_named():
         soft_value_iteration(mdp, r, init=torch.full((6,), float("nan")))
     with pytest.raises(TypeError, match="init: expected a tensor"):
         soft_value_iteration(mdp, r, init=[0.0] * 6)
+
+
+# ------------------------------------- cycles: value-iteration sweeps between the Newton steps
+
+
+def _newton_steps(monkeypatch):
+    """The tolerances of the Newton steps' linear solves, recorded as soft VI runs."""
+    import torch_aitl.planning as planning
+
+    calls = []
+    solve = planning.solve_forward
+
+    def counted(*args, **kw):
+        calls.append(kw["tol"])
+        return solve(*args, **kw)
+
+    monkeypatch.setattr(planning, "solve_forward", counted)
+    return calls
+
+
+def _bellman_residual(mdp, r, V):
+    from torch_aitl.planning import _state_action_reward, soft_bellman_backup
+
+    _, BV = soft_bellman_backup(mdp, _state_action_reward(mdp, r, False), V)
+    return float((BV - V).abs().max() / V.abs().max().clamp_min(1.0))
+
+
+@pytest.mark.parametrize("gamma", [0.99, 0.999])
+@pytest.mark.parametrize("linear", ["dense", "splu", "gmres"])
+def test_sweeps_between_newton_steps_save_newton_steps_and_keep_the_fixed_point(gamma, linear, monkeypatch):
+    import torch_aitl.planning as planning
+    from torch_aitl.envs.gridworld import make_gridworld
+
+    mdp = make_gridworld(16, gamma=gamma, walls=[(4, 4)], goals=[(15, 15)], seed=5).mdp
+    assert mdp.num_states >= planning.SWEEP_MIN_STATES and mdp.depth is None
+    r = torch.randn(2, mdp.num_features, generator=torch.Generator().manual_seed(47)) @ mdp.features_masked.T
+    steps = _newton_steps(monkeypatch)
+    res = soft_value_iteration(mdp, r, linear_method=linear)
+    with_sweeps = len(steps)
+    steps.clear()
+    monkeypatch.setattr(planning, "SWEEP_MIN_STATES", 10**9)  # plain soft policy iteration
+    ref = soft_value_iteration(mdp, r, linear_method="dense")
+    assert with_sweeps < len(steps)
+    assert res.iterations > ref.iterations  # the sweeps are backups
+    for V in (res.V, ref.V):
+        assert max(_bellman_residual(mdp, r[b], V[b]) for b in range(2)) <= 1e-12
+    assert float((res.V - ref.V).abs().max() / ref.V.abs().max()) < 1e-10
+    torch.testing.assert_close(res.policy, ref.policy, rtol=0, atol=1e-10)
+    one = soft_value_iteration(mdp, r[1], linear_method=linear)  # batched == one at a time
+    torch.testing.assert_close(one.V, res.V[1], rtol=0, atol=1e-10 * float(res.V.abs().max()))
+
+
+def test_budget_running_out_in_the_sweeps_names_the_residual():
+    from torch_aitl.envs.gridworld import make_gridworld
+
+    mdp = make_gridworld(16, gamma=0.99, seed=6).mdp
+    r = torch.randn(mdp.num_features, generator=torch.Generator().manual_seed(48)) @ mdp.features_masked.T
+    full = soft_value_iteration(mdp, r)
+    budget = 10 + 1 + 15  # warm-up, first Newton test, then the sweeps after the first step
+    assert full.iterations > budget
+    with pytest.raises(ConvergenceError, match=r"relative residual [0-9.e+-]+ > tol=1e-12 after 1 Newton .* "
+                                               r"26 Bellman backups \(max_iter=26\)"):
+        soft_value_iteration(mdp, r, max_iter=budget)
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        res = soft_value_iteration(mdp, r, max_iter=budget, on_nonconvergence="warn")
+    assert res.iterations == budget
+    assert _bellman_residual(mdp, r, res.V) > 1e-12
+
+
+@pytest.mark.parametrize("state_action", [False, True])
+def test_unrolled_gradient_through_the_sweeps_is_the_implicit_one(state_action):
+    from torch_aitl.envs.gridworld import make_gridworld
+
+    mdp = make_gridworld(15, gamma=0.99, goals=[(0, 14)], seed=7).mdp
+    g = torch.Generator().manual_seed(49)
+    lam = torch.randn(mdp.num_features, generator=g, requires_grad=True)
+    w = torch.randn(mdp.num_states, generator=g)
+    grads = []
+    for grad in ("implicit", "unroll"):
+        r = lam @ mdp.features_masked.T
+        if state_action:
+            r = r.unsqueeze(-1) * torch.linspace(0.5, 1.5, mdp.num_actions)
+        res = soft_value_iteration(mdp, r, state_action=state_action, grad=grad, linear_method="splu",
+                                   adjoint_method="splu")
+        grads.append(torch.autograd.grad((res.V * w).sum() + res.log_policy[..., 1].sum(), lam)[0])
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-9, atol=1e-9 * float(grads[0].abs().max()))
+
+
+@pytest.mark.parametrize("grad", ["implicit", "unroll"])
+def test_gradcheck_with_sweeps_between_newton_steps(grad, monkeypatch):
+    import torch_aitl.planning as planning
+
+    monkeypatch.setattr(planning, "SWEEP_MIN_STATES", 0)  # sweeps on a small MDP too
+    mdp = random_mdp(S=7, A=3, gamma=0.99, terminal=(2,), seed=50, sparse=True)
+    r = torch.randn(2, 7, generator=torch.Generator().manual_seed(51), requires_grad=True)
+    steps = _newton_steps(monkeypatch)
+    soft_value_iteration(mdp, r.detach(), linear_method="splu")
+    monkeypatch.setattr(planning, "SWEEP_MIN_STATES", 10**9)
+    n_with = len(steps)
+    steps.clear()
+    soft_value_iteration(mdp, r.detach(), linear_method="splu")
+    assert n_with < len(steps)  # the sweeps ran
+    monkeypatch.setattr(planning, "SWEEP_MIN_STATES", 0)
+
+    def f(r):
+        res = soft_value_iteration(mdp, r, grad=grad, tol=1e-14, linear_method="splu", adjoint_method="splu")
+        return res.V, res.policy
+
+    assert torch.autograd.gradcheck(f, (r,), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("state_action", [False, True])
+@pytest.mark.parametrize("product", ["scipy", "torch"])
+def test_fast_state_major_backups_equal_the_soft_bellman_backup(dtype, state_action, product):
+    from torch_aitl.planning import _Backups, _state_action_reward, soft_bellman_backup
+
+    mdp = random_mdp(S=9, A=3, gamma=0.95, terminal=(4,), seed=52, sparse=True).to(dtype)
+    g = torch.Generator().manual_seed(53)
+    r = torch.randn(2, 3, 9, 3, generator=g) if state_action else torch.randn(2, 3, 9, generator=g)
+    r_sa = _state_action_reward(mdp, r.to(dtype), state_action)
+    V = torch.randn(2, 3, 9, generator=g).to(dtype)
+    backup = _Backups(mdp, r_sa)
+    assert backup.fast
+    if product == "torch":
+        backup.scipy = None  # the path a GPU takes
+    policy, BV = backup(backup.to_state_major(V))
+    Q, want = soft_bellman_backup(mdp, r_sa, V)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(backup.from_state_major(BV), want, rtol=tol, atol=tol)
+    torch.testing.assert_close(policy().reshape(2, 3, 9, 3), torch.softmax(Q, -1), rtol=tol, atol=tol)
+    assert BV.dtype == dtype

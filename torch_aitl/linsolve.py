@@ -278,9 +278,11 @@ def gmres(
 LU_CACHE = 64
 #: Memory the kept factorisations may take together (the newest one is always kept).
 LU_CACHE_BYTES = 3 * 2**30
-#: Refinement steps allowed with a kept factorisation before a new one is made (each is a
-#: triangular solve of every column; at 10^4 states about five cost one factorisation).
-MAX_REFINE = 5
+#: Column solves (pairs of triangular solves) allowed with a kept factorisation before a new one
+#: is made: preconditioned GMRES gets ``REUSE_SOLVES // C`` steps for ``C`` columns (at least
+#: one). About what a factorisation costs (measured at 10^4 states: 14-18 ms against 0.6 ms per
+#: column solve, docs/solvers.md).
+REUSE_SOLVES = 20
 
 
 class _Factor:
@@ -485,7 +487,8 @@ def splu(
         bnorm = np.maximum(np.linalg.norm(bi, axis=0), np.finfo(np.float64).tiny)
         x, lu = None, cache.get(i)
         if lu is not None and tol > 0 and lu.shape == (S, S):
-            x, res = _preconditioned_gmres(op, lambda v: lu.solve(v, trans=trans), bi, bnorm, tol, MAX_REFINE)
+            x, res = _preconditioned_gmres(op, lambda v: lu.solve(v, trans=trans), bi, bnorm, tol,
+                                           max(1, REUSE_SOLVES // bi.shape[1]))
             if not res <= tol:
                 x = None
         if x is None:

@@ -129,7 +129,10 @@ NEWTON_RANGE = 0.1
 #: MDPs with fewer states run no sweeps: there a Newton step's (dense) solve costs a few backups
 #: (measured on gridworlds at gamma 0.99, docs/solvers.md: sweeps lose at 144 states, tie at 196, win at 256).
 SWEEP_MIN_STATES = 200
-ETA_SCALE = 1.0
+#: Largest relative residual allowed to a Newton step's linear solve. Looser solves (0.1) let
+#: soft policy iteration stall far from the fixed point at gamma 0.999 when a kept
+#: factorisation preconditions them (each step is then no longer a policy improvement).
+ETA_MAX = 1e-3
 
 
 def _transitions_action_major(mdp: TabularMDP) -> Tensor:
@@ -320,7 +323,7 @@ def _soft_policy_iteration(
         # quadratic; the floor stays above what the Krylov solver can reach in floating point.
         # Unrolled, the solve's backward (the same solver, same tolerance) carries the gradient:
         # tight solves keep it exact.
-        eta = max(min(tol, 0.1), 1e-13) if unroll else min(0.1, max(ETA_SCALE * res, 1e-13))
+        eta = max(min(tol, ETA_MAX), 1e-13) if unroll else min(ETA_MAX, max(res, 1e-13))
         delta = solve_forward(mdp, policy(), (BV - V).T.unsqueeze(-1), method=linear, tol=eta,
                               max_iter=INNER_MAX_ITER, on_nonconvergence="ignore")
         V = V + delta.squeeze(-1).T
