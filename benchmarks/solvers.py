@@ -3,12 +3,14 @@
 Gridworlds with cycles (:func:`torch_aitl.envs.gridworld.make_gridworld`: 5 actions, slip 0.2 so
 K = 2 successors, 8 random binary features, no goal), n x n for n = 30, 100, 300, 1000, float64,
 every figure the median of ``--repeats`` runs in this process, each against its baselines in the
-same run. Appends nothing: it writes its own section of ``benchmarks/results.md`` (``--out``),
-replacing the previous one.
+same run. It writes its own section of ``benchmarks/results.md`` (``--out``), replacing the
+previous one, or with ``--append`` adds its run at the end of that section (for a long run done
+separately, e.g. ``--sizes 1000``).
 
 1. ``solve``: soft VI + feature expectations ``mu (S, d)`` to 1e-10, at gamma 0.99 and 0.999:
-   soft policy iteration with each linear solver (``auto`` and each method) vs today's plain
-   soft VI + Neumann series (``method="vi"`` / ``"iterative"``) vs a vectorised numpy value
+   soft policy iteration with sweeps between its steps (``method="newton"``, the default) with
+   each linear solver (``auto`` and each method) vs plain soft policy iteration
+   (``method="pi"``, the previous default) vs today's plain soft VI + Neumann series (``method="vi"`` / ``"iterative"``) vs a vectorised numpy value
    iteration + Neumann series vs dense LU where it fits; the relative error against the most
    exact solve of the row group, the Bellman residual and mu's residual reached, and how many
    full passes over the MDP's arrays the time is worth at the measured memory bandwidth.
@@ -103,13 +105,15 @@ def _time_once(fn):
     return time.perf_counter() - t0, out
 
 
-def bench_solve(sizes, gammas, repeats: int, budget: float, bandwidth: float, max_gmres: int = 10**5) -> Table:
+def bench_solve(sizes, gammas, repeats: int, budget: float, bandwidth: float, max_gmres: int = 10**5,
+                max_pi: int = 10**5) -> Table:
+    from torch_aitl import linsolve
     from torch_aitl.evaluation import choose_method, feature_expectations
     from torch_aitl.planning import _state_action_reward, soft_bellman_backup, soft_value_iteration
 
     tab = Table(
         "1. Soft VI + feature expectations (d = 8) to 1e-10 on gridworlds with cycles, float64",
-        ["n x n (S)", "gamma", "method", "time", "Newton steps / backups", "rel. error (V, mu)",
+        ["n x n (S)", "gamma", "method", "time", "Newton steps / LU factorisations / backups", "rel. error (V, mu)",
          "residual (Bellman, mu)", "passes at bandwidth", "repeats"],
     )
     for n in sizes:
@@ -122,19 +126,28 @@ def bench_solve(sizes, gammas, repeats: int, budget: float, bandwidth: float, ma
             t_sweep, _ = timed(lambda: soft_bellman_backup(mdp, r_sa, torch.zeros(S, dtype=mdp.dtype)), 5)
             sweeps_needed = math.log(TOL) / math.log(gamma)
             auto = choose_method(mdp)
-            methods = [("auto", "auto")]
-            methods += [(m, m) for m in ("splu", "gmres") if m != auto and (m != "splu" or S <= 10**5)
+            methods = [("auto", "auto", "newton")]
+            methods += [(m, m, "newton") for m in ("splu", "gmres") if m != auto and (m != "splu" or S <= 10**5)
                         and (m != "gmres" or S <= max_gmres)]
             if S <= 2500:
-                methods.append(("dense", "dense"))
+                methods.append(("dense", "dense", "newton"))
+            if S <= max_pi:
+                methods.append(("pi", auto, "pi"))
             results = {}
-            for label, lin in methods:
-                def run(lin=lin):
-                    res = soft_value_iteration(mdp, r, linear_method=lin)
+            for label, lin, how in methods:
+                def run(lin=lin, how=how):
+                    mdp.__dict__.pop("_lu_cache", None)  # start with no factorisation kept (the order stays)
+                    res = soft_value_iteration(mdp, r, linear_method=lin, method=how)
                     return res, feature_expectations(mdp, res.policy, method=lin)
                 reps = repeats if S <= 10**5 else 1
-                t, (res, mu) = timed(run, reps, warmup=1 if S <= 10**5 else 0)
-                results[label] = (t, res.V, res.policy, mu, f"{res.iterations - 10 - 1} / {res.iterations}", reps)
+                warm = 1 if S <= 10**5 else 0
+                if warm:
+                    run()
+                before = dict(linsolve.counts)
+                t, (res, mu) = timed(run, reps, warmup=0)
+                facs = (linsolve.counts["factorisations"] - before["factorisations"]) / reps
+                facs = f"{facs:.0f}" if lin in ("splu", "auto") and (lin != "auto" or auto == "splu") else "-"
+                results[label] = (t, res.V, res.policy, mu, f"{res.newton_steps} / {facs} / {res.iterations}", reps)
             ref_label = "dense" if "dense" in results else ("splu" if "splu" in results or auto == "splu" else "auto")
             ref_label = ref_label if ref_label in results else "auto"
             _, V_ref, _, mu_ref, _, _ = results[ref_label]
@@ -146,12 +159,12 @@ def bench_solve(sizes, gammas, repeats: int, budget: float, bandwidth: float, ma
                     res = soft_value_iteration(mdp, r, method="vi", max_iter=10**6)
                     return res, feature_expectations(mdp, res.policy, method="iterative")
                 t, (res, mu) = _time_once(today)
-                baselines.append(("today: soft VI + Neumann", t, res.V, res.policy, mu, f"- / {res.iterations}", 1))
+                baselines.append(("today: soft VI + Neumann", t, res.V, res.policy, mu, f"- / - / {res.iterations}", 1))
                 ns, nprob = mdp.next_states.numpy(), mdp.next_probs.numpy()
                 t, (V, pi, mu_np, it) = _time_once(lambda: _numpy_vi_neumann(ns, nprob, r.numpy(), mdp.features_masked.numpy(),
                                                                            gamma, TOL))
                 baselines.append(("numpy: soft VI + Neumann", t, torch.from_numpy(V), torch.from_numpy(pi),
-                                  torch.from_numpy(mu_np), f"- / {it}", 1))
+                                  torch.from_numpy(mu_np), f"- / - / {it}", 1))
             else:
                 tab.notes.append(f"n = {n}, gamma = {gamma}: the VI + Neumann baselines were skipped, predicted "
                                  f"{fmt_s(predicted)} ({sweeps_needed:.0f} sweeps for VI and for mu's series at "
@@ -161,8 +174,9 @@ def bench_solve(sizes, gammas, repeats: int, budget: float, bandwidth: float, ma
                 err_v = float((V - V_ref).abs().max() / V_ref.abs().max())
                 err_mu = float((mu - mu_ref).abs().max() / mu_ref.abs().max())
                 res_v, res_mu = _residuals(mdp, V, pol, mu)
-                name = f"Newton + {auto} (auto)" if label == "auto" else (f"Newton + {label}" if label in
-                                                                          ("splu", "gmres", "dense") else label)
+                name = (f"Newton + sweeps + {auto} (auto)" if label == "auto" else
+                        f"Newton + sweeps + {label}" if label in ("splu", "gmres", "dense") else
+                        f"plain Newton + {auto} (`method='pi'`, before)" if label == "pi" else label)
                 if label == ref_label:
                     name += " [reference]"
                 tab.rows.append([f"{n} x {n} ({S:,})", gamma, name, fmt_s(t), steps, f"{err_v:.0e}, {err_mu:.0e}",
@@ -171,9 +185,13 @@ def bench_solve(sizes, gammas, repeats: int, budget: float, bandwidth: float, ma
             tab.notes.append(f"n = {n}, gamma = {gamma}: one Bellman backup {fmt_s(t_sweep)} "
                              f"({fmt_bytes(sweep)} read at least: {sweep / t_sweep / bandwidth:.0%} of bandwidth).")
     tab.notes += [
-        "Newton = soft policy iteration (`soft_value_iteration(mdp, r, linear_method=...)`, 10 value-iteration "
-        "sweeps first), then `feature_expectations(mdp, policy, method=...)` with the same linear solver; "
-        "'Newton steps / backups' counts its linear solves and all Bellman backups.",
+        "Newton + sweeps = soft policy iteration with value-iteration sweeps between its steps while far "
+        "from the fixed point (`soft_value_iteration(mdp, r, linear_method=...)`, the default "
+        "`method='newton'`), plain Newton = a Newton step after every backup (`method='pi'`, the previous "
+        "default); both start with 10 value-iteration sweeps, then `feature_expectations(mdp, policy, "
+        "method=...)` with the same linear solver. 'Newton steps / LU factorisations / backups': its linear "
+        "solves, the sparse LU factorisations of one call (soft VI and mu together; each call starts with no "
+        "factorisation kept; '-' where no splu runs) and all Bellman backups.",
         "today = `soft_value_iteration(mdp, r, method='vi')` + `feature_expectations(..., method='iterative')`, "
         "the code path before soft policy iteration; numpy = the same two fixed-point iterations written in "
         "vectorised numpy. Both stop at a step below 1e-12 (relative).",
@@ -258,15 +276,20 @@ def bench_imitation(sizes, horizon: int, repeats: int, imitation_python: str | N
     return tab
 
 
-def write_section(path: str, text: str) -> None:
-    """Replace this benchmark's section of ``path`` (from its heading to the next ``## ``) with ``text``."""
+def write_section(path: str, text: str, append: bool = False) -> None:
+    """Replace this benchmark's section of ``path`` (from its heading to the next ``## ``) with
+    ``text``, or with ``append`` add ``text`` at the end of the section (a further run)."""
     old = open(path).read() if os.path.exists(path) else ""
+    if text.startswith(SECTION):  # a whole section, heading included
+        text = text[len(SECTION):].lstrip("\n")
     start = old.find(SECTION)
     if start < 0:
-        new = old.rstrip() + "\n\n" + text if old else text
+        body = SECTION + "\n\n" + text
+        new = old.rstrip() + "\n\n" + body if old else body
     else:
         end = old.find("\n## ", start + len(SECTION))
-        new = old[:start] + text.rstrip() + ("\n" + old[end:] if end >= 0 else "\n")
+        kept = old[start:end if end >= 0 else len(old)].rstrip() + "\n\n" if append else SECTION + "\n\n"
+        new = old[:start] + kept + text.rstrip() + ("\n" + old[end:] if end >= 0 else "\n")
     with open(path, "w") as f:
         f.write(new)
 
@@ -282,7 +305,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     parser.add_argument("--max-gmres", type=int, default=10**5,
                         help="largest S with a GMRES row where GMRES is not the auto choice (it is slow on CPU)")
+    parser.add_argument("--max-pi", type=int, default=10**5,
+                        help="largest S with a plain soft policy iteration row (method='pi', the previous default)")
     parser.add_argument("--out", default=os.path.join(HERE, "results.md"), help="markdown file whose section to write")
+    parser.add_argument("--append", action="store_true",
+                        help="add this run at the end of the section instead of replacing the section")
     parser.add_argument("--imitation-python", default=None, help="interpreter with imitation installed")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -299,18 +326,21 @@ def main(argv: list[str] | None = None) -> int:
     info = machine()
     tables = []
     if "solve" in only:
-        tables.append(bench_solve(sizes, gammas, repeats, 5.0 if args.quick else args.budget, bandwidth, args.max_gmres))
+        tables.append(bench_solve(sizes, gammas, repeats, 5.0 if args.quick else args.budget, bandwidth, args.max_gmres,
+                                  args.max_pi))
     if "batched" in only:
         tables.append(bench_batched([6] if args.quick else [30, 100], [1, 4] if args.quick else [1, 4, 16, 64], repeats))
         print(tables[-1].markdown(), file=sys.stderr, flush=True)
     if "imitation" in only:
         tables.append(bench_imitation([5] if args.quick else [10, 30], 100, repeats, args.imitation_python))
-    head = [SECTION, "", "Machine: " + ", ".join(f"{k} {v}" for k, v in info.items())
+    command = "python -m benchmarks.solvers " + " ".join(argv if argv is not None else sys.argv[1:])
+    head = [f"#### Run: `{command.strip()}`", "",
+            "Machine: " + ", ".join(f"{k} {v}" for k, v in info.items())
             + f"; copy bandwidth {bandwidth / 1e9:.1f} GB/s (torch `copy_` of {fmt_bytes(bw_bytes)}).", ""]
     text = "\n".join(head) + "\n" + "\n".join(t.markdown() for t in tables)
-    print(text)
+    print(SECTION + "\n\n" + text)
     if args.out:
-        write_section(args.out, text)
+        write_section(args.out, text, append=args.append)
     return 0
 
 

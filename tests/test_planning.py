@@ -352,8 +352,8 @@ def test_newton_nonconvergence_names_the_residual():
     r = torch.randn(6, generator=torch.Generator().manual_seed(43))
     with pytest.raises(ConvergenceError, match=r"relative residual [0-9.e+-]+ > tol=1e-12 after 0 Newton"):
         soft_value_iteration(mdp, r, max_iter=11)  # the budget ends after the warm-up sweeps
-    with pytest.raises(ValueError, match="method: expected 'auto', 'newton' or 'vi'"):
-        soft_value_iteration(mdp, r, method="pi")
+    with pytest.raises(ValueError, match="method: expected 'auto', 'newton', 'pi' or 'vi'"):
+        soft_value_iteration(mdp, r, method="policy-iteration")
     with pytest.raises(ValueError, match="method: expected one of"):
         soft_value_iteration(mdp, r, linear_method="lu")
 
@@ -429,10 +429,10 @@ def test_sweeps_between_newton_steps_save_newton_steps_and_keep_the_fixed_point(
     steps = _newton_steps(monkeypatch)
     res = soft_value_iteration(mdp, r, linear_method=linear)
     with_sweeps = len(steps)
+    assert res.newton_steps == with_sweeps
     steps.clear()
-    monkeypatch.setattr(planning, "SWEEP_MIN_STATES", 10**9)  # plain soft policy iteration
-    ref = soft_value_iteration(mdp, r, linear_method="dense")
-    assert with_sweeps < len(steps)
+    ref = soft_value_iteration(mdp, r, linear_method="dense", method="pi")  # plain soft policy iteration
+    assert with_sweeps < len(steps) == ref.newton_steps
     assert res.iterations > ref.iterations  # the sweeps are backups
     for V in (res.V, ref.V):
         assert max(_bellman_residual(mdp, r[b], V[b]) for b in range(2)) <= 1e-12

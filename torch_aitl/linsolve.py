@@ -285,6 +285,11 @@ LU_CACHE_BYTES = 3 * 2**30
 REUSE_SOLVES = 20
 
 
+#: Work done by :func:`splu` since import (diagnostics, e.g. for benchmarks): factorisations made
+#: and column solves (a pair of triangular solves for one right-hand side).
+counts = {"factorisations": 0, "column_solves": 0}
+
+
 class _Factor:
     """A SuperLU factorisation of ``A`` or of ``A[q][:, q]`` (then ``q`` is kept), solving for ``A``."""
 
@@ -295,6 +300,7 @@ class _Factor:
     def _solve(self, b: np.ndarray, trans: str) -> np.ndarray:
         # SuperLU's solve of several right-hand sides at once is several times slower than
         # one column at a time (measured at 10^4 states: 16 ms for 8 columns, 0.6 ms for one).
+        counts["column_solves"] += 1 if b.ndim == 1 else b.shape[1]
         if b.ndim == 1 or b.shape[1] == 1:
             return self.lu.solve(b, trans=trans)
         out = np.empty_like(b, order="F")
@@ -386,6 +392,7 @@ def _factor(mdp: TabularMDP, spla, asm: _Assembly, data: np.ndarray) -> _Factor:
     which skips the ordering (a quarter of the factor time at 10^4 states).
     """
     opts = dict(diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    counts["factorisations"] += 1
     if asm.q is None:
         lu = spla.splu(asm.csr(data).tocsc(), permc_spec="MMD_AT_PLUS_A", **opts)
         mdp.__dict__["_lu_order"] = np.argsort(lu.perm_c)
@@ -410,6 +417,10 @@ def _preconditioned_gmres(op, solve, b: np.ndarray, bnorm: np.ndarray, tol: floa
     if res0 <= tol or max_steps < 1:
         return x, res0
     S, C = b.shape
+    # With several columns a step costs several solves: skip the attempt when the first residual,
+    # which estimates refinement's contraction (r = (A_old - A) x), predicts more steps than allowed.
+    if C > 1 and (res0 >= 1 or math.log(tol / res0) / math.log(res0) > max_steps):
+        return x, res0
     tiny = np.finfo(np.float64).tiny
     Vb = np.zeros((max_steps + 1, S, C))
     Z = np.zeros((max_steps, S, C))

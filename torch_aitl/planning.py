@@ -27,9 +27,12 @@ method on the soft Bellman equation ``F(V) = B(V) - V = 0`` with ``B(V) = logsum
 the Jacobian of ``B`` is ``gamma P_pi`` for the softmax policy ``pi`` of ``B``'s ``Q``, so a Newton
 step solves ``(I - gamma P_pi) delta = F(V)``: it evaluates the current policy's soft value with
 one linear solve (:func:`~torch_aitl.evaluation.solve_forward`). Globally convergent (each step
-is a soft policy improvement) and quadratic near the fixed point; a few value-iteration sweeps
-first bring it close. The linear solves are inexact early on (relative tolerance about the
-current residual) and tight at the end. ``method="vi"`` keeps plain value iteration. ``horizon=H`` gives the finite-horizon, time-indexed
+is a soft policy improvement) and quadratic near the fixed point. Far from it, value-iteration
+sweeps run between the Newton steps while they cut the residual fast (they correct the policy
+much more cheaply than the slow early Newton steps, each a factorisation); ``method="pi"`` is
+plain soft policy iteration without them. The linear solves are inexact early on (relative
+tolerance about the current residual, at most :data:`ETA_MAX`) and tight at the end.
+``method="vi"`` keeps plain value iteration. ``horizon=H`` gives the finite-horizon, time-indexed
 solution instead (imitation's ``mce_partition_fh``).
 """
 
@@ -66,6 +69,8 @@ class SoftVIResult:
         policy: ``(..., S, A)`` the soft-optimal policy ``exp(Q - V)``.
         log_policy: ``(..., S, A)`` its log, computed stably.
         iterations: number of Bellman backups run.
+        newton_steps: Newton steps (linear solves) of soft policy iteration; 0 for value
+            iteration and the exact paths (bounded depth, ``horizon``).
     """
 
     V: Tensor
@@ -73,6 +78,7 @@ class SoftVIResult:
     policy: Tensor
     log_policy: Tensor
     iterations: int
+    newton_steps: int = 0
 
 
 def _state_action_reward(mdp: TabularMDP, reward: Tensor, state_action: bool) -> Tensor:
@@ -221,7 +227,8 @@ class _Backups:
 def _fixed_point(
     mdp: TabularMDP, r_sa: Tensor, tol: float, max_iter: int, on_nonconvergence: str, *, unroll: bool = False,
     method: str = "auto", linear_method: str = "auto", init: Tensor | None = None,
-) -> tuple[Tensor, int]:
+) -> tuple[Tensor, int, int]:
+    # ``(V, Bellman backups, Newton steps)``.
     # Differentiable when called with grad enabled (grad="unroll"); the stopping test is not.
     # Unrolled, the gradient is that of the last iterate, and V converging does not mean its
     # derivative has (from V* = V_0 = 0 the first sweep changes nothing and dV/dr would be I).
@@ -230,10 +237,10 @@ def _fixed_point(
     depth = mdp.depth
     if depth is not None and depth <= max_iter:
         # Bounded depth: `depth` backups from 0 are exact, values and (unrolled) derivatives alike.
-        return _exact_soft_values(mdp, r_sa, depth), depth
+        return _exact_soft_values(mdp, r_sa, depth), depth, 0
     if method != "vi":
         return _soft_policy_iteration(mdp, r_sa, tol, max_iter, on_nonconvergence, linear_method, unroll=unroll,
-                                      init=init)
+                                      init=init, sweeps=method != "pi")
     V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device) if init is None else init
     D = torch.zeros_like(V) if unroll else None
     for it in range(1, max_iter + 1):
@@ -248,25 +255,34 @@ def _fixed_point(
                 done = done and bool((D_new - D).abs().amax() <= tol * D_new.abs().amax().clamp_min(1.0))
                 D = D_new
         if done:
-            return V, it
+            return V, it, 0
     _report(
         f"soft value iteration did not converge: tol={tol} not reached within max_iter={max_iter} iterations "
         f"(last step {step.item():.3g}); raise max_iter or tol",
         on_nonconvergence,
     )
-    return V, max_iter
+    return V, max_iter, 0
 
 
 def _soft_policy_iteration(
     mdp: TabularMDP, r_sa: Tensor, tol: float, max_iter: int, on_nonconvergence: str, linear_method: str,
-    *, unroll: bool = False, init: Tensor | None = None,
-) -> tuple[Tensor, int]:
-    """Newton's method on ``B(V) = V`` (soft policy iteration): ``V (..., S)`` and the backups run.
+    *, unroll: bool = False, init: Tensor | None = None, sweeps: bool = True,
+) -> tuple[Tensor, int, int]:
+    """Newton's method on ``B(V) = V`` (soft policy iteration): ``V (..., S)``, the backups run
+    and the Newton steps taken.
 
     Starts from ``init (..., S)`` if given, else from :data:`WARM_SWEEPS` value-iteration sweeps from 0.
+    With ``sweeps`` (``method="newton"``; MDPs of at least :data:`SWEEP_MIN_STATES` states) each
+    Newton step taken far from the fixed point (``max |F| / (1 - gamma) >`` :data:`NEWTON_RANGE`)
+    is followed by value-iteration sweeps, in chunks of :data:`SWEEP_CHUNK`, while each chunk
+    cuts the residual by :data:`SWEEP_RATIO` and it stays outside that range. From the value of
+    the policy just evaluated the sweeps correct the policy where it is far from optimal, quickly
+    (on a 100 x 100 grid at gamma 0.99 the residual falls 1000x in 50 sweeps, then slows to
+    value iteration's rate): they replace most of the slow "global" Newton steps, each of which
+    costs a factorisation (3 instead of 11 there, docs/solvers.md).
 
     Stops when ``max |B(V) - V| <= tol * max(1, max |V|)`` (one host synchronisation per Newton
-    step, none inside the linear solves' cycles). Differentiable when grad is enabled (``unroll``):
+    step or chunk of sweeps, none inside the linear solves' cycles). Differentiable when grad is enabled (``unroll``):
     every step is ordinary autograd through the backup and a differentiable linear solve, and it
     always takes at least one Newton step, whose derivative is the implicit one up to ``O(|F|)``
     (``J`` is the exact Jacobian at the iterate, so the step's derivative in ``V`` vanishes).
@@ -292,7 +308,7 @@ def _soft_policy_iteration(
         return big / scale, big
 
     far = NEWTON_RANGE * (1 - mdp.gamma)  # absolute residual above which sweeps run
-    sweeps = mdp.num_states >= SWEEP_MIN_STATES
+    sweeps = sweeps and mdp.num_states >= SWEEP_MIN_STATES
 
     for step in range(MAX_NEWTON + 1):
         policy, BV = backup(V)
@@ -316,7 +332,7 @@ def _soft_policy_iteration(
         # Unrolled, the last update must be a Newton step: its derivative is the implicit one up
         # to O(residual) whatever came before, while sweeps only shrink a derivative's error by gamma.
         if res <= tol and (not unroll or (step > 0 and not swept)):
-            return backup.from_state_major(V), backups
+            return backup.from_state_major(V), backups, step
         if step == MAX_NEWTON or backups >= max_iter:
             break
         # Inexact Newton: a relative residual of about the current one keeps the convergence
@@ -332,7 +348,7 @@ def _soft_policy_iteration(
         f"steps ({linear} linear solves) and {backups} Bellman backups (max_iter={max_iter}); raise max_iter or tol",
         on_nonconvergence,
     )
-    return backup.from_state_major(V), backups
+    return backup.from_state_major(V), backups, step
 
 
 def _exact_soft_values(mdp: TabularMDP, r_sa: Tensor, depth: int) -> Tensor:
@@ -410,15 +426,14 @@ class _ImplicitSoftVI(torch.autograd.Function):
     @staticmethod
     def forward(ctx, r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method, method, linear_method, init):
         with torch.no_grad():
-            V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
-                                    linear_method=linear_method, init=init)
+            V, iters, newton = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
+                                            linear_method=linear_method, init=init)
         ctx.mdp, ctx.tol, ctx.method = mdp, tol, adjoint_method
         ctx.save_for_backward(r_sa, V)
-        ctx.iters = iters
-        return V, torch.tensor(iters)
+        return V, torch.tensor([iters, newton])
 
     @staticmethod
-    def backward(ctx, grad_V, _grad_iters):
+    def backward(ctx, grad_V, _grad_counts):
         r_sa, V = ctx.saved_tensors
         mdp = ctx.mdp
         with torch.no_grad():  # the policy at the fixed point, recomputed: forward-only calls never need it
@@ -484,8 +499,11 @@ def soft_value_iteration(
             for ``t = H-1 .. 0`` (``H - t`` steps to go; imitation's ``mce_partition_fh``).
             Gradients then flow by autograd through the ``H`` backups (exact); ``tol``,
             ``max_iter``, ``grad`` and ``adjoint_method`` do not apply.
-        method: on an MDP with cycles, ``"newton"`` (soft policy iteration) or ``"vi"`` (plain
-            soft value iteration); ``"auto"`` is ``"newton"``. Bounded depth is always exact.
+        method: on an MDP with cycles, ``"newton"`` (soft policy iteration with value-iteration
+            sweeps between its steps far from the fixed point), ``"pi"`` (plain soft policy
+            iteration: a Newton step after every backup) or ``"vi"`` (plain soft value
+            iteration); ``"auto"`` is ``"newton"`` (measured, docs/solvers.md). Bounded depth is
+            always exact.
         linear_method: the linear solver of the Newton steps (as ``adjoint_method``).
         init: a starting guess ``V0`` of shape ``V``'s (``reward``'s without the action axis),
             e.g. the solution for a nearby reward: Newton then starts from it (no warm-up sweeps)
@@ -507,8 +525,8 @@ def soft_value_iteration(
         raise ValueError(f"grad: expected 'implicit' or 'unroll', got {grad!r}")
     if max_iter < 1:
         raise ValueError(f"max_iter: expected >= 1, got {max_iter}")
-    if method not in ("auto", "newton", "vi"):
-        raise ValueError(f"method: expected 'auto', 'newton' or 'vi', got {method!r}")
+    if method not in ("auto", "newton", "pi", "vi"):
+        raise ValueError(f"method: expected 'auto', 'newton', 'pi' or 'vi', got {method!r}")
     for m in (linear_method, adjoint_method):
         choose_method(mdp, m)  # validates the name
     r_sa = _state_action_reward(mdp, reward, state_action)
@@ -522,17 +540,18 @@ def soft_value_iteration(
     init = _check_init(init, r_sa)
     if not (torch.is_grad_enabled() and r_sa.requires_grad):  # nothing to differentiate
         with torch.no_grad():
-            V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
-                                    linear_method=linear_method, init=init)
+            V, iters, newton = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
+                                            linear_method=linear_method, init=init)
     elif grad == "implicit":
-        V, iters = _ImplicitSoftVI.apply(r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method, method,
+        V, counts = _ImplicitSoftVI.apply(r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method, method,
                                          linear_method, init)
-        iters = int(iters)
+        iters, newton = (int(x) for x in counts)
     else:
-        V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, unroll=True, method=method,
+        V, iters, newton = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, unroll=True, method=method,
                                 linear_method=linear_method, init=init)
     Q, log_policy = _outputs(mdp, r_sa, V)
-    return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=iters)
+    return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=iters,
+                        newton_steps=newton)
 
 
 def value_iteration(
