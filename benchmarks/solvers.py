@@ -107,7 +107,7 @@ def _time_once(fn):
 
 def bench_solve(sizes, gammas, repeats: int, budget: float, bandwidth: float, max_gmres: int = 10**5,
                 max_pi: int = 10**5) -> Table:
-    from torch_aitl import linsolve
+    from torch_aitl import ConvergenceError, linsolve
     from torch_aitl.evaluation import choose_method, feature_expectations
     from torch_aitl.planning import _state_action_reward, soft_bellman_backup, soft_value_iteration
 
@@ -141,10 +141,14 @@ def bench_solve(sizes, gammas, repeats: int, budget: float, bandwidth: float, ma
                     return res, feature_expectations(mdp, res.policy, method=lin)
                 reps = repeats if S <= 10**5 else 1
                 warm = 1 if S <= 10**5 else 0
-                if warm:
-                    run()
-                before = dict(linsolve.counts)
-                t, (res, mu) = timed(run, reps, warmup=0)
+                try:
+                    if warm:
+                        run()
+                    before = dict(linsolve.counts)
+                    t, (res, mu) = timed(run, reps, warmup=0)
+                except ConvergenceError as err:  # plain soft policy iteration can run out of Newton steps
+                    tab.notes.append(f"n = {n}, gamma = {gamma}: {label} ({how}, {lin}) raised ConvergenceError: {err}")
+                    continue
                 facs = (linsolve.counts["factorisations"] - before["factorisations"]) / reps
                 facs = f"{facs:.0f}" if lin in ("splu", "auto") and (lin != "auto" or auto == "splu") else "-"
                 results[label] = (t, res.V, res.policy, mu, f"{res.newton_steps} / {facs} / {res.iterations}", reps)

@@ -135,9 +135,11 @@ NEWTON_RANGE = 0.1
 #: MDPs with fewer states run no sweeps: there a Newton step's (dense) solve costs a few backups
 #: (measured on gridworlds at gamma 0.99, docs/solvers.md: sweeps lose at 144 states, tie at 196, win at 256).
 SWEEP_MIN_STATES = 200
-#: Largest relative residual allowed to a Newton step's linear solve. Looser solves (0.1) let
-#: soft policy iteration stall far from the fixed point at gamma 0.999 when a kept
-#: factorisation preconditions them (each step is then no longer a policy improvement).
+#: Largest relative residual allowed to a Newton step's linear solve (in the max-norm sense: the
+#: solvers' 2-norm tolerance is this over ``sqrt(S)``). Looser solves let soft policy iteration
+#: stall far from the fixed point at gamma 0.999 when a kept factorisation preconditions them
+#: (each step is then no longer a policy improvement): measured with 0.1 on a 9 x 9 grid, and
+#: with 1e-3 in the 2-norm on a 300 x 300 grid.
 ETA_MAX = 1e-3
 
 
@@ -339,7 +341,8 @@ def _soft_policy_iteration(
         # quadratic; the floor stays above what the Krylov solver can reach in floating point.
         # Unrolled, the solve's backward (the same solver, same tolerance) carries the gradient:
         # tight solves keep it exact.
-        eta = max(min(tol, ETA_MAX), 1e-13) if unroll else min(ETA_MAX, max(res, 1e-13))
+        # The solvers' tolerance is on the 2-norm, which lets the max-norm error be sqrt(S) larger.
+        eta = max(min(tol if unroll else res, ETA_MAX) / math.sqrt(mdp.num_states), 1e-13)
         delta = solve_forward(mdp, policy(), (BV - V).T.unsqueeze(-1), method=linear, tol=eta,
                               max_iter=INNER_MAX_ITER, on_nonconvergence="ignore")
         V = V + delta.squeeze(-1).T
