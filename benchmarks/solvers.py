@@ -7,6 +7,8 @@ same run. It writes its own section of ``benchmarks/results.md`` (``--out``), re
 previous one, or with ``--append`` adds its run at the end of that section (for a long run done
 separately, e.g. ``--sizes 1000``).
 
+Benchmarks (``--only``): 1 ``solve``, 2 ``batched``, 3 ``imitation``, 4 ``parts``.
+
 1. ``solve``: soft VI + feature expectations ``mu (S, d)`` to 1e-10, at gamma 0.99 and 0.999:
    soft policy iteration with sweeps between its steps (``method="newton"``, the default) with
    each linear solver (``auto`` and each method) vs plain soft policy iteration
@@ -18,6 +20,9 @@ separately, e.g. ``--sizes 1000``).
 3. ``imitation``: HumanCompatibleAI imitation's finite-horizon ``mce_partition_fh`` +
    ``mce_occupancy_measures`` vs ``soft_value_iteration(..., horizon=H)`` +
    ``finite_horizon_occupancy`` at H = 100 (imitation needs the dense (S, A, S) array, so small n).
+4. ``parts``: one backup (``soft_bellman_backup`` and soft policy iteration's state-major one),
+   one LU factorisation, SuperLU's solve of 8 columns at once and one at a time, at n = 100; and
+   soft VI + mu with and without the sweeps between Newton steps on small grids.
 
 Baselines whose predicted time exceeds ``--budget`` seconds are skipped, with the prediction from
 the measured cost of one sweep times the sweeps their tolerance needs (``log(tol) / log(gamma)``).
@@ -280,6 +285,70 @@ def bench_imitation(sizes, horizon: int, repeats: int, imitation_python: str | N
     return tab
 
 
+def bench_parts(repeats: int, quick: bool) -> Table:
+    """What the soft policy iteration's choices rest on: a backup, a factorisation and a solve at
+    n = 100, and sweeps between the Newton steps (``method="newton"``) against none (``"pi"``)
+    on small grids (where ``SWEEP_MIN_STATES`` comes from)."""
+    import scipy.sparse.linalg as spla
+
+    import torch_aitl.planning as planning
+    from torch_aitl import linsolve
+    from torch_aitl.evaluation import feature_expectations
+    from torch_aitl.planning import _Backups, _state_action_reward, soft_bellman_backup, soft_value_iteration
+
+    tab = Table("4. Parts (gamma = 0.99, float64): backups, factorisation, solves; sweeps on small grids",
+                ["what", "S", "time", "repeats"])
+    n = 10 if quick else 100
+    mdp = _world(n, 0.99)
+    S = mdp.num_states
+    r_sa = _state_action_reward(mdp, _reward(mdp), False)
+    V = torch.zeros(S, dtype=mdp.dtype)
+    reps = 20 * repeats
+    t, _ = timed(lambda: soft_bellman_backup(mdp, r_sa, V), reps)
+    tab.rows.append(["`soft_bellman_backup` (the `method='vi'` path)", f"{S:,}", fmt_s(t), reps])
+    fast = _Backups(mdp, r_sa)
+    Vs = fast.to_state_major(V)
+    t, _ = timed(lambda: fast(Vs), reps)
+    tab.rows.append(["state-major backup of soft policy iteration (scipy CSR product, CPU)", f"{S:,}", fmt_s(t), reps])
+    fast.scipy = None
+    t, _ = timed(lambda: fast(Vs), reps)
+    tab.rows.append(["the same with torch's CSR product (the GPU path)", f"{S:,}", fmt_s(t), reps])
+    pi = torch.softmax(torch.randn(1, S, mdp.num_actions, generator=torch.Generator().manual_seed(1),
+                                   dtype=mdp.dtype), -1)
+    vals = linsolve.policy_matrix_values(mdp, pi)
+    linsolve.splu(mdp, vals, torch.ones(1, S, 1, dtype=mdp.dtype))  # finds the order
+    asm = linsolve._assembly(mdp, linsolve.pattern(mdp))
+    data = asm.data(vals[0].numpy(), mdp.gamma)
+    t, lu = timed(lambda: linsolve._factor(mdp, spla, asm, data), repeats)
+    tab.rows.append([f"one LU factorisation of I - gamma P_pi (fill {lu.lu.nnz:,})", f"{S:,}", fmt_s(t), repeats])
+    b = np.asfortranarray(np.random.default_rng(0).standard_normal((S, mdp.num_features)))
+    t, _ = timed(lambda: lu.lu.solve(b), reps)
+    tab.rows.append([f"SuperLU solve of {mdp.num_features} columns at once", f"{S:,}", fmt_s(t), reps])
+    t, _ = timed(lambda: lu._solve(b, "N"), reps)
+    tab.rows.append([f"the same {mdp.num_features} columns one at a time (`splu`'s way)", f"{S:,}", fmt_s(t), reps])
+    for side in ((3, 6) if quick else (6, 10, 12, 14, 16)):
+        small = _world(side, 0.99)
+        r = _reward(small)
+        for how in ("newton", "pi"):
+            keep = planning.SWEEP_MIN_STATES
+            planning.SWEEP_MIN_STATES = 0  # sweeps at every size, to compare
+            try:
+                def run(how=how):
+                    small.__dict__.pop("_lu_cache", None)
+                    res = soft_value_iteration(small, r, method=how)
+                    return res, feature_expectations(small, res.policy)
+                t, (res, _) = timed(run, 10 * repeats)
+            finally:
+                planning.SWEEP_MIN_STATES = keep
+            what = "with sweeps (`method='newton'`)" if how == "newton" else "no sweeps (`method='pi'`)"
+            tab.rows.append([f"soft VI + mu, {side} x {side} grid, {what}: {res.newton_steps} Newton steps, "
+                             f"{res.iterations} backups", f"{small.num_states:,}", fmt_s(t), 10 * repeats])
+    tab.notes.append("Factorisation: `linsolve._factor` on a random softmax policy's matrix, in the MDP's kept order "
+                     "(as every factorisation after the first). Small grids: the linear solver `auto` picks "
+                     "(dense LU up to 256 states); `SWEEP_MIN_STATES` set to 0 for both rows.")
+    return tab
+
+
 def write_section(path: str, text: str, append: bool = False) -> None:
     """Replace this benchmark's section of ``path`` (from its heading to the next ``## ``) with
     ``text``, or with ``append`` add ``text`` at the end of the section (a further run)."""
@@ -301,7 +370,8 @@ def write_section(path: str, text: str, append: bool = False) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.solvers", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny sizes, one repeat: a smoke test")
-    parser.add_argument("--only", default="solve,batched,imitation", help="comma-separated subset of solve,batched,imitation")
+    parser.add_argument("--only", default="solve,batched,imitation,parts",
+                        help="comma-separated subset of solve,batched,imitation,parts")
     parser.add_argument("--sizes", default=None, help="grid sides for benchmark 1 (default 30,100,300,1000)")
     parser.add_argument("--gammas", default=None, help="discounts for benchmark 1 (default 0.99,0.999; --quick 0.99)")
     parser.add_argument("--repeats", type=int, default=None, help="repeats per measurement (default 3; --quick 1)")
@@ -319,9 +389,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.set_default_dtype(torch.float64)
     only = set(args.only.split(","))
-    unknown = only - {"solve", "batched", "imitation"}
+    unknown = only - {"solve", "batched", "imitation", "parts"}
     if unknown:
-        parser.error(f"--only: unknown benchmark(s) {sorted(unknown)}; expected solve, batched, imitation")
+        parser.error(f"--only: unknown benchmark(s) {sorted(unknown)}; expected solve, batched, imitation, parts")
     repeats = args.repeats or (1 if args.quick else 3)
     sizes = [int(x) for x in (args.sizes or ("6" if args.quick else "30,100,300,1000")).split(",")]
     gammas = [float(x) for x in (args.gammas or ("0.99" if args.quick else "0.99,0.999")).split(",")]
@@ -337,6 +407,8 @@ def main(argv: list[str] | None = None) -> int:
         print(tables[-1].markdown(), file=sys.stderr, flush=True)
     if "imitation" in only:
         tables.append(bench_imitation([5] if args.quick else [10, 30], 100, repeats, args.imitation_python))
+    if "parts" in only:
+        tables.append(bench_parts(repeats, args.quick))
     command = "python -m benchmarks.solvers " + " ".join(argv if argv is not None else sys.argv[1:])
     head = [f"#### Run: `{command.strip()}`", "",
             "Machine: " + ", ".join(f"{k} {v}" for k, v in info.items())

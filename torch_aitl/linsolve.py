@@ -280,8 +280,8 @@ LU_CACHE = 64
 LU_CACHE_BYTES = 3 * 2**30
 #: Column solves (pairs of triangular solves) allowed with a kept factorisation before a new one
 #: is made: preconditioned GMRES gets ``REUSE_SOLVES // C`` steps for ``C`` columns (at least
-#: one). About what a factorisation costs (measured at 10^4 states: 14-18 ms against 0.6 ms per
-#: column solve, docs/solvers.md).
+#: one). About what a factorisation costs (at 10^4 states 18.6 ms against ~1.1 ms per column
+#: solve, docs/solvers.md).
 REUSE_SOLVES = 20
 
 
@@ -299,7 +299,8 @@ class _Factor:
 
     def _solve(self, b: np.ndarray, trans: str) -> np.ndarray:
         # SuperLU's solve of several right-hand sides at once is several times slower than
-        # one column at a time (measured at 10^4 states: 16 ms for 8 columns, 0.6 ms for one).
+        # one column at a time (`python -m benchmarks.solvers --only parts`: 28.2 ms against
+        # 8.7 ms for 8 columns at 10^4 states).
         counts["column_solves"] += 1 if b.ndim == 1 else b.shape[1]
         if b.ndim == 1 or b.shape[1] == 1:
             return self.lu.solve(b, trans=trans)

@@ -133,7 +133,7 @@ MAX_SWEEP_CHUNKS = 50
 #: last factorisation.
 NEWTON_RANGE = 0.1
 #: MDPs with fewer states run no sweeps: there a Newton step's (dense) solve costs a few backups
-#: (measured on gridworlds at gamma 0.99, docs/solvers.md: sweeps lose at 144 states, tie at 196, win at 256).
+#: and either way differs by a few ms; from 256 states the sweeps win clearly (docs/solvers.md).
 SWEEP_MIN_STATES = 200
 #: Largest relative residual allowed to a Newton step's linear solve (in the max-norm sense: the
 #: solvers' 2-norm tolerance is this over ``sqrt(S)``). Looser solves let soft policy iteration
