@@ -278,9 +278,16 @@ def gmres(
 LU_CACHE = 64
 #: Memory the kept factorisations may take together (the newest one is always kept).
 LU_CACHE_BYTES = 3 * 2**30
-#: Refinement steps allowed with a kept factorisation before a new one is made (each is a
-#: triangular solve of every column; at 10^4 states about five cost one factorisation).
-MAX_REFINE = 5
+#: Column solves (pairs of triangular solves) allowed with a kept factorisation before a new one
+#: is made: preconditioned GMRES gets ``REUSE_SOLVES // C`` steps for ``C`` columns (at least
+#: one). About what a factorisation costs (at 10^4 states 18.6 ms against ~1.1 ms per column
+#: solve, docs/solvers.md).
+REUSE_SOLVES = 20
+
+
+#: Work done by :func:`splu` since import (diagnostics, e.g. for benchmarks): factorisations made
+#: and column solves (a pair of triangular solves for one right-hand side).
+counts = {"factorisations": 0, "column_solves": 0}
 
 
 class _Factor:
@@ -290,17 +297,90 @@ class _Factor:
         self.lu, self.q, self.shape = lu, q, lu.shape
         self.nbytes = 12 * int(lu.nnz)  # values and row indices of L + U
 
+    def _solve(self, b: np.ndarray, trans: str) -> np.ndarray:
+        # SuperLU's solve of several right-hand sides at once is several times slower than
+        # one column at a time (`python -m benchmarks.solvers --only parts`: 28.2 ms against
+        # 8.7 ms for 8 columns at 10^4 states).
+        counts["column_solves"] += 1 if b.ndim == 1 else b.shape[1]
+        if b.ndim == 1 or b.shape[1] == 1:
+            return self.lu.solve(b, trans=trans)
+        out = np.empty_like(b, order="F")
+        for j in range(b.shape[1]):
+            out[:, j] = self.lu.solve(np.ascontiguousarray(b[:, j]), trans=trans)
+        return out
+
     def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
         if self.q is None:
-            return self.lu.solve(b, trans=trans)
+            return self._solve(b, trans)
         # B = A[q][:, q] (and B^T = A^T[q][:, q]): A x = b  <=>  B x[q] = b[q].
         x = np.empty_like(b)
-        x[self.q] = self.lu.solve(np.asfortranarray(b[self.q]), trans=trans)
+        x[self.q] = self._solve(np.asfortranarray(b[self.q]), trans)
         return x
 
 
-def _factor(mdp: TabularMDP, spla, A) -> _Factor:
-    """SuperLU factorisation of ``A = I - gamma P_pi`` (CSC), ordered for its near-symmetric pattern.
+class _Assembly:
+    """Index maps that assemble ``A = I - gamma P_pi`` from :func:`policy_matrix_values` (per MDP).
+
+    ``csr``: ``A`` in CSR (rows sorted, the diagonal always stored); with an order ``q``, also the
+    CSC structure of ``A[q][:, q]`` and where each of ``A``'s stored entries goes in it, so a
+    policy's matrix is two scatters instead of sparse arithmetic, a conversion and a permutation.
+    """
+
+    def __init__(self, pat: Pattern, q: np.ndarray | None):
+        import scipy.sparse as sp
+
+        S = pat.S
+        crow, col = pat.crow.numpy(), pat.col.numpy()
+        rows = np.repeat(np.arange(S), np.diff(crow))
+        # A's entries: the pattern's (value -gamma P) then the diagonal (value 1), summed.
+        r_all = np.concatenate([rows, np.arange(S)])
+        c_all = np.concatenate([col, np.arange(S)])
+        key = r_all.astype(np.int64) * S + c_all
+        uniq, where = np.unique(key, return_inverse=True)  # CSR order of A
+        self.S, self.nnz = S, uniq.size
+        self.p_slot, self.d_slot = where[: col.size], where[col.size:]
+        ar, ac = uniq // S, uniq % S
+        self.indptr = np.concatenate([[0], np.bincount(ar, minlength=S).cumsum()]).astype(np.int32)
+        self.indices = ac.astype(np.int32)
+        self.q = q
+        if q is not None:
+            inv = np.empty(S, dtype=np.int64)
+            inv[q] = np.arange(S)  # A[q][:, q][i, j] = A[q[i], q[j]]: entry (r, c) -> (inv[r], inv[c])
+            pr, pc = inv[ar], inv[ac]
+            order = np.lexsort((pr, pc))  # CSC: by column, then row
+            self.perm_slot = np.empty(uniq.size, dtype=np.int64)
+            self.perm_slot[order] = np.arange(uniq.size)
+            self.perm_indptr = np.concatenate([[0], np.bincount(pc, minlength=S).cumsum()]).astype(np.int32)
+            self.perm_indices = pr[order].astype(np.int32)
+        self._sp = sp
+
+    def data(self, vals: np.ndarray, gamma: float) -> np.ndarray:
+        data = np.zeros(self.nnz)
+        data[self.p_slot] = -gamma * vals
+        data[self.d_slot] += 1.0
+        return data
+
+    def csr(self, data: np.ndarray):
+        return self._sp.csr_matrix((data, self.indices, self.indptr), shape=(self.S, self.S))
+
+    def permuted_csc(self, data: np.ndarray):
+        out = np.empty_like(data)
+        out[self.perm_slot] = data
+        return self._sp.csc_matrix((out, self.perm_indices, self.perm_indptr), shape=(self.S, self.S))
+
+
+def _assembly(mdp: TabularMDP, pat: Pattern) -> _Assembly:
+    """The cached :class:`_Assembly` of ``mdp`` (rebuilt once the factorisation order is known)."""
+    q = mdp.__dict__.get("_lu_order")
+    asm = mdp.__dict__.get("_lu_assembly")
+    if asm is None or asm.S != pat.S or (asm.q is None) != (q is None):
+        asm = _Assembly(pat, q)
+        mdp.__dict__["_lu_assembly"] = asm
+    return asm
+
+
+def _factor(mdp: TabularMDP, spla, asm: _Assembly, data: np.ndarray) -> _Factor:
+    """SuperLU factorisation of ``A = I - gamma P_pi`` (``data`` in ``asm``'s CSR order), ordered for its near-symmetric pattern.
 
     ``A`` is strictly row diagonally dominant (``gamma < 1``), so elimination in the diagonal
     order is stable without pivoting (growth factor at most 2): ``diag_pivot_thresh=0`` keeps
@@ -313,12 +393,70 @@ def _factor(mdp: TabularMDP, spla, A) -> _Factor:
     which skips the ordering (a quarter of the factor time at 10^4 states).
     """
     opts = dict(diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
-    q = mdp.__dict__.get("_lu_order")
-    if q is None or q.shape[0] != A.shape[0]:
-        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **opts)
+    counts["factorisations"] += 1
+    if asm.q is None:
+        lu = spla.splu(asm.csr(data).tocsc(), permc_spec="MMD_AT_PLUS_A", **opts)
         mdp.__dict__["_lu_order"] = np.argsort(lu.perm_c)
         return _Factor(lu, None)
-    return _Factor(spla.splu(A[q][:, q].tocsc(), permc_spec="NATURAL", **opts), q)
+    return _Factor(spla.splu(asm.permuted_csc(data), permc_spec="NATURAL", **opts), asm.q)
+
+
+def _preconditioned_gmres(op, solve, b: np.ndarray, bnorm: np.ndarray, tol: float, max_steps: int):
+    """GMRES for ``op x = b`` (``b (S, C)``, every column its own Krylov space) right-preconditioned
+    by ``solve`` (a kept factorisation of a nearby matrix), from ``x = solve(b)``.
+
+    Returns ``(x, worst relative residual)``; gives up (returns what it has) when the residual
+    does not shrink fast enough to reach ``tol`` within ``max_steps`` preconditioned steps, the
+    point where a new factorisation is cheaper. At a policy close to the factorised one this is
+    iterative refinement (one step per digit group); where refinement would stall or diverge
+    (the policy moved too far) the Krylov space still converges in a few steps.
+    """
+    x = solve(b)
+    r = b - op @ x
+    beta = np.linalg.norm(r, axis=0)  # (C,)
+    res0 = float((beta / bnorm).max())
+    if res0 <= tol or max_steps < 1:
+        return x, res0
+    S, C = b.shape
+    # With several columns a step costs several solves: skip the attempt when the first residual,
+    # which estimates refinement's contraction (r = (A_old - A) x), predicts more steps than allowed.
+    if C > 1 and (res0 >= 1 or math.log(tol / res0) / math.log(res0) > max_steps):
+        return x, res0
+    tiny = np.finfo(np.float64).tiny
+    Vb = np.zeros((max_steps + 1, S, C))
+    Z = np.zeros((max_steps, S, C))
+    H = np.zeros((C, max_steps + 1, max_steps))
+    Vb[0] = r / np.maximum(beta, tiny)
+    res = res0
+    for j in range(max_steps):
+        Z[j] = solve(np.asfortranarray(Vb[j]))
+        w = op @ Z[j]
+        for _ in range(2):  # classical Gram-Schmidt twice
+            h = np.einsum("ksc,sc->ck", Vb[: j + 1], w)  # (C, j + 1)
+            w = w - np.einsum("ksc,ck->sc", Vb[: j + 1], h)
+            H[:, : j + 1, j] += h
+        hn = np.linalg.norm(w, axis=0)
+        H[:, j + 1, j] = hn
+        Vb[j + 1] = w / np.where(hn > tiny, hn, 1.0)
+        # Least squares per column: min || beta e1 - H y ||.
+        k = j + 1
+        e1 = np.zeros((C, k + 1))
+        e1[:, 0] = beta
+        y = np.stack([np.linalg.lstsq(H[c, : k + 1, :k], e1[c], rcond=None)[0] for c in range(C)])  # (C, k)
+        resid = np.linalg.norm(e1[:, :, None] - H[:, : k + 1, :k] @ y[:, :, None], axis=(1, 2))
+        new = float((resid / bnorm).max())
+        if new <= tol or j == max_steps - 1:
+            res = new
+            break
+        # Rate so far: give up when it predicts more steps than are left.
+        rate = (new / res0) ** (1.0 / k)
+        if not rate < 1 or math.log(tol / new) / math.log(max(rate, tiny)) > max_steps - k:
+            res = new
+            break
+        res = new
+    x = x + np.einsum("ksc,ck->sc", Z[:k], y)
+    res = float((np.linalg.norm(b - op @ x, axis=0) / bnorm).max())  # the true residual
+    return x, res
 
 
 def splu(
@@ -341,47 +479,32 @@ def splu(
     Returns:
         ``X (B, S, C)``.
     """
-    import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
     if rhs.device.type != "cpu":
         raise ValueError(f"method='splu': runs on CPU tensors only, got device {rhs.device}; use 'gmres'")
     pat = pattern(mdp)
     S = pat.S
-    crow, col = pat.crow.numpy(), pat.col.numpy()
-    eye = sp.identity(S, dtype=np.float64, format="csr")
     vals = values.detach().to(torch.float64).numpy()
     b = rhs.detach().to(torch.float64).numpy()
     out = np.empty_like(b)
     cache = mdp.__dict__.setdefault("_lu_cache", {})
     trans = "T" if transposed else "N"
     for i in range(vals.shape[0]):  # one factorisation per policy is the unit of work
-        A = (eye - mdp.gamma * sp.csr_matrix((vals[i], col, crow), shape=(S, S))).tocsr()
+        asm = _assembly(mdp, pat)
+        data = asm.data(vals[i], mdp.gamma)
+        A = asm.csr(data)
         op = A.T if transposed else A
         bi = np.asfortranarray(b[i])  # SuperLU solves column-major right-hand sides in place
         bnorm = np.maximum(np.linalg.norm(bi, axis=0), np.finfo(np.float64).tiny)
         x, lu = None, cache.get(i)
         if lu is not None and tol > 0 and lu.shape == (S, S):
-            x = lu.solve(bi, trans=trans)
-            res = float((np.linalg.norm(bi - op @ x, axis=0) / bnorm).max())
-            left = MAX_REFINE
-            for _ in range(MAX_REFINE):
-                if res <= tol:
-                    break
-                r = bi - op @ x
-                x = x + lu.solve(np.asfortranarray(r), trans=trans)
-                new = float((np.linalg.norm(bi - op @ x, axis=0) / bnorm).max())
-                left -= 1
-                # Give up early when the rate reached predicts more steps than are left: a new
-                # factorisation is then cheaper than the refinement still to come.
-                slow = not new < 0.5 * res or (new > tol and math.log(tol / new) / math.log(new / res) > left)
-                res = new
-                if slow:
-                    break
+            x, res = _preconditioned_gmres(op, lambda v: lu.solve(v, trans=trans), bi, bnorm, tol,
+                                           max(1, REUSE_SOLVES // bi.shape[1]))
             if not res <= tol:
                 x = None
         if x is None:
-            lu = _factor(mdp, spla, A.tocsc())
+            lu = _factor(mdp, spla, asm, data)
             cache.pop(i, None)
             # Bound what is kept by count and by memory (10^6 grid states: ~1 GB a factorisation).
             while cache and (len(cache) >= LU_CACHE or sum(f.nbytes for f in cache.values()) + lu.nbytes > LU_CACHE_BYTES):

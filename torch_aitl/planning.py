@@ -27,14 +27,19 @@ method on the soft Bellman equation ``F(V) = B(V) - V = 0`` with ``B(V) = logsum
 the Jacobian of ``B`` is ``gamma P_pi`` for the softmax policy ``pi`` of ``B``'s ``Q``, so a Newton
 step solves ``(I - gamma P_pi) delta = F(V)``: it evaluates the current policy's soft value with
 one linear solve (:func:`~torch_aitl.evaluation.solve_forward`). Globally convergent (each step
-is a soft policy improvement) and quadratic near the fixed point; a few value-iteration sweeps
-first bring it close. The linear solves are inexact early on (relative tolerance about the
-current residual) and tight at the end. ``method="vi"`` keeps plain value iteration. ``horizon=H`` gives the finite-horizon, time-indexed
+is a soft policy improvement) and quadratic near the fixed point. Far from it, value-iteration
+sweeps run between the Newton steps while they cut the residual fast (they correct the policy
+much more cheaply than the slow early Newton steps, each a factorisation); ``method="pi"`` is
+plain soft policy iteration without them. The linear solves are inexact early on (relative
+tolerance about the current residual, at most :data:`ETA_MAX`) and tight at the end.
+``method="vi"`` keeps plain value iteration. ``horizon=H`` gives the finite-horizon, time-indexed
 solution instead (imitation's ``mce_partition_fh``).
 """
 
 from __future__ import annotations
 
+import math
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -64,6 +69,8 @@ class SoftVIResult:
         policy: ``(..., S, A)`` the soft-optimal policy ``exp(Q - V)``.
         log_policy: ``(..., S, A)`` its log, computed stably.
         iterations: number of Bellman backups run.
+        newton_steps: Newton steps (linear solves) of soft policy iteration; 0 for value
+            iteration and the exact paths (bounded depth, ``horizon``).
     """
 
     V: Tensor
@@ -71,6 +78,7 @@ class SoftVIResult:
     policy: Tensor
     log_policy: Tensor
     iterations: int
+    newton_steps: int = 0
 
 
 def _state_action_reward(mdp: TabularMDP, reward: Tensor, state_action: bool) -> Tensor:
@@ -110,12 +118,119 @@ WARM_SWEEPS = 10
 MAX_NEWTON = 50
 #: Krylov steps allowed per inner linear solve of a Newton step.
 INNER_MAX_ITER = 3000
+#: Between Newton steps, value-iteration sweeps run in chunks of this many (one host
+#: synchronisation per chunk, for the residual test).
+SWEEP_CHUNK = 10
+#: A sweep phase goes on while each chunk cuts the Bellman residual by at least this factor
+#: (right after a Newton step the sweeps correct the policy fast; once they slow to
+#: value iteration's rate ``gamma^SWEEP_CHUNK`` a Newton step is cheaper).
+SWEEP_RATIO = 0.5
+#: Chunks allowed in one sweep phase.
+MAX_SWEEP_CHUNKS = 50
+#: Sweeps run only while the Newton step could be large: while ``max |B(V) - V| / (1 - gamma)``
+#: (a bound on that step, in units of the soft-max temperature) is above this. Below it a step
+#: changes the policy little, Newton converges quadratically and its linear solves reuse the
+#: last factorisation.
+NEWTON_RANGE = 0.1
+#: MDPs with fewer states run no sweeps: there a Newton step's (dense) solve costs a few backups
+#: and either way differs by a few ms; from 256 states the sweeps win clearly (docs/solvers.md).
+SWEEP_MIN_STATES = 200
+#: Largest relative residual allowed to a Newton step's linear solve (in the max-norm sense: the
+#: solvers' 2-norm tolerance is this over ``sqrt(S)``). Looser solves let soft policy iteration
+#: stall far from the fixed point at gamma 0.999 when a kept factorisation preconditions them
+#: (each step is then no longer a policy improvement): measured with 0.1 on a 9 x 9 grid, and
+#: with 1e-3 in the 2-norm on a 300 x 300 grid.
+ETA_MAX = 1e-3
+
+
+def _transitions_action_major(mdp: TabularMDP) -> Tensor:
+    """``T`` of the sparse form as a CSR matrix ``(A S, S)``, row ``a S + s`` (cached on the MDP)."""
+    T = mdp.__dict__.get("_T_action_major")
+    if T is None:
+        S, A = mdp.num_states, mdp.num_actions
+        K = mdp.next_states.shape[-1]
+        rows = torch.arange(A * S, device=mdp.device).view(A, S, 1).expand(A, S, K)
+        cols = mdp.next_states.permute(1, 0, 2)
+        vals = mdp.next_probs.permute(1, 0, 2)
+        keep = vals > 0
+        with warnings.catch_warnings():  # "sparse CSR support is in beta": it is the layout we need
+            warnings.simplefilter("ignore", UserWarning)
+            T = torch.sparse_coo_tensor(torch.stack([rows[keep], cols[keep]]), vals[keep], (A * S, S),
+                                        check_invariants=False).coalesce().to_sparse_csr()
+        mdp.__dict__["_T_action_major"] = T
+    return T
+
+
+def _scipy_csr(mdp: TabularMDP):
+    """:func:`_transitions_action_major` as a scipy CSR matrix sharing its memory (cached; CPU)."""
+    M = mdp.__dict__.get("_T_action_major_scipy")
+    if M is None:
+        import scipy.sparse as sp
+
+        T = _transitions_action_major(mdp)
+        M = sp.csr_matrix((T.values().numpy(), T.col_indices().numpy(), T.crow_indices().numpy()), shape=tuple(T.shape))
+        mdp.__dict__["_T_action_major_scipy"] = M
+    return M
+
+
+class _Backups:
+    """Soft Bellman backups of ``V (S, B)`` (state-major, the batch innermost) for ``r_sa (..., S, A)``.
+
+    On the sparse form without autograd one backup is one sparse product with the action-major
+    ``T`` and a logsumexp over the leading action axis (several times faster than
+    :func:`soft_bellman_backup`'s reduction over a trailing axis of a few actions); otherwise it is
+    :func:`soft_bellman_backup` itself (differentiable, for ``grad="unroll"``).
+    """
+
+    def __init__(self, mdp: TabularMDP, r_sa: Tensor):
+        S, A = mdp.num_states, mdp.num_actions
+        self.mdp, self.batch = mdp, r_sa.shape[:-2]
+        self.fast = mdp.is_sparse and not (torch.is_grad_enabled() and r_sa.requires_grad)
+        if self.fast:
+            self.T = _transitions_action_major(mdp)
+            self.scipy = _scipy_csr(mdp) if mdp.device.type == "cpu" else None
+            if r_sa.stride(-1) == 0:  # a state reward broadcast over actions
+                self.r = r_sa[..., 0].reshape(-1, S).T.unsqueeze(0)  # (1, S, B)
+            else:
+                self.r = r_sa.reshape(-1, S, A).permute(2, 1, 0).contiguous()  # (A, S, B)
+            self.live = mdp.nonterminal.unsqueeze(-1)  # (S, 1)
+        else:
+            self.r = r_sa.reshape(-1, S, A)
+
+    def __call__(self, V: Tensor):
+        """``(policy, B(V))``: ``B(V) (S, B)`` and a function giving the policy ``(B, S, A)`` of its ``Q``."""
+        mdp = self.mdp
+        if not self.fast:
+            Q, BV = soft_bellman_backup(mdp, self.r, V.T)
+            return (lambda: torch.softmax(Q, dim=-1)), BV.T
+        A, S = mdp.num_actions, mdp.num_states
+        E = torch.add(self.r, self._expect(V).view(A, S, -1), alpha=mdp.gamma)  # Q (A, S, B)
+        m = E.amax(0)
+        E.sub_(m).exp_()  # exp(Q - max_a Q)
+        z = E.sum(0)
+        V_new = z.log().add_(m).mul_(self.live)
+        return (lambda: (E / z).permute(2, 1, 0)), V_new
+
+    def _expect(self, V: Tensor) -> Tensor:
+        """``T V``: ``(A S, B)`` for ``V (S, B)``."""
+        if self.scipy is not None:  # CPU: scipy's CSR product is ~2x torch's at these sizes
+            return torch.from_numpy(self.scipy @ V.numpy())
+        if V.shape[1] == 1:
+            return torch.mv(self.T, V.view(-1)).unsqueeze(-1)
+        return self.T @ V
+
+    def to_state_major(self, V: Tensor) -> Tensor:
+        return V.reshape(-1, self.mdp.num_states).T
+
+    def from_state_major(self, V: Tensor) -> Tensor:
+        return V.T.reshape(*self.batch, self.mdp.num_states)
 
 
 def _fixed_point(
     mdp: TabularMDP, r_sa: Tensor, tol: float, max_iter: int, on_nonconvergence: str, *, unroll: bool = False,
     method: str = "auto", linear_method: str = "auto", init: Tensor | None = None,
-) -> tuple[Tensor, int]:
+) -> tuple[Tensor, int, int]:
+    # ``(V, Bellman backups, Newton steps)``.
     # Differentiable when called with grad enabled (grad="unroll"); the stopping test is not.
     # Unrolled, the gradient is that of the last iterate, and V converging does not mean its
     # derivative has (from V* = V_0 = 0 the first sweep changes nothing and dV/dr would be I).
@@ -124,10 +239,10 @@ def _fixed_point(
     depth = mdp.depth
     if depth is not None and depth <= max_iter:
         # Bounded depth: `depth` backups from 0 are exact, values and (unrolled) derivatives alike.
-        return _exact_soft_values(mdp, r_sa, depth), depth
+        return _exact_soft_values(mdp, r_sa, depth), depth, 0
     if method != "vi":
         return _soft_policy_iteration(mdp, r_sa, tol, max_iter, on_nonconvergence, linear_method, unroll=unroll,
-                                      init=init)
+                                      init=init, sweeps=method != "pi")
     V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device) if init is None else init
     D = torch.zeros_like(V) if unroll else None
     for it in range(1, max_iter + 1):
@@ -142,25 +257,34 @@ def _fixed_point(
                 done = done and bool((D_new - D).abs().amax() <= tol * D_new.abs().amax().clamp_min(1.0))
                 D = D_new
         if done:
-            return V, it
+            return V, it, 0
     _report(
         f"soft value iteration did not converge: tol={tol} not reached within max_iter={max_iter} iterations "
         f"(last step {step.item():.3g}); raise max_iter or tol",
         on_nonconvergence,
     )
-    return V, max_iter
+    return V, max_iter, 0
 
 
 def _soft_policy_iteration(
     mdp: TabularMDP, r_sa: Tensor, tol: float, max_iter: int, on_nonconvergence: str, linear_method: str,
-    *, unroll: bool = False, init: Tensor | None = None,
-) -> tuple[Tensor, int]:
-    """Newton's method on ``B(V) = V`` (soft policy iteration): ``V (..., S)`` and the backups run.
+    *, unroll: bool = False, init: Tensor | None = None, sweeps: bool = True,
+) -> tuple[Tensor, int, int]:
+    """Newton's method on ``B(V) = V`` (soft policy iteration): ``V (..., S)``, the backups run
+    and the Newton steps taken.
 
     Starts from ``init (..., S)`` if given, else from :data:`WARM_SWEEPS` value-iteration sweeps from 0.
+    With ``sweeps`` (``method="newton"``; MDPs of at least :data:`SWEEP_MIN_STATES` states) each
+    Newton step taken far from the fixed point (``max |F| / (1 - gamma) >`` :data:`NEWTON_RANGE`)
+    is followed by value-iteration sweeps, in chunks of :data:`SWEEP_CHUNK`, while each chunk
+    cuts the residual by :data:`SWEEP_RATIO` and it stays outside that range. From the value of
+    the policy just evaluated the sweeps correct the policy where it is far from optimal, quickly
+    (on a 100 x 100 grid at gamma 0.99 the residual falls 1000x in 50 sweeps, then slows to
+    value iteration's rate): they replace most of the slow "global" Newton steps, each of which
+    costs a factorisation (3 instead of 11 there, docs/solvers.md).
 
     Stops when ``max |B(V) - V| <= tol * max(1, max |V|)`` (one host synchronisation per Newton
-    step, none inside the linear solves' cycles). Differentiable when grad is enabled (``unroll``):
+    step or chunk of sweeps, none inside the linear solves' cycles). Differentiable when grad is enabled (``unroll``):
     every step is ordinary autograd through the backup and a differentiable linear solve, and it
     always takes at least one Newton step, whose derivative is the implicit one up to ``O(|F|)``
     (``J`` is the exact Jacobian at the iterate, so the step's derivative in ``V`` vanishes).
@@ -168,39 +292,66 @@ def _soft_policy_iteration(
     linear = choose_method(mdp, linear_method)
     if linear == "iterative":  # a Neumann series inside Newton would be value iteration again
         linear = "gmres"
-    backups = 0
+    backup = _Backups(mdp, r_sa)
+    B = math.prod(r_sa.shape[:-2])
     if init is not None:
-        V = init
+        V = backup.to_state_major(init)
     else:
-        V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
+        V = torch.zeros(mdp.num_states, B, dtype=r_sa.dtype, device=r_sa.device)
+    backups = 0
     for _ in range(0 if init is not None else min(WARM_SWEEPS, max_iter)):
-        _, V = soft_bellman_backup(mdp, r_sa, V)
+        _, V = backup(V)
         backups += 1
     res = float("inf")
-    for step in range(MAX_NEWTON + 1):
-        Q, BV = soft_bellman_backup(mdp, r_sa, V)
-        backups += 1
-        F = BV - V
+
+    def residual(F: Tensor, V: Tensor) -> tuple[float, float]:  # one host synchronisation
         with torch.no_grad():
-            scale = V.abs().amax().clamp_min(1.0)
-            res = float(F.abs().amax() / scale)
-        if res <= tol and (step > 0 or not unroll):
-            return V, backups
+            big, scale = torch.stack([F.abs().amax(), V.abs().amax().clamp_min(1.0)]).tolist()
+        return big / scale, big
+
+    far = NEWTON_RANGE * (1 - mdp.gamma)  # absolute residual above which sweeps run
+    sweeps = sweeps and mdp.num_states >= SWEEP_MIN_STATES
+
+    for step in range(MAX_NEWTON + 1):
+        policy, BV = backup(V)
+        backups += 1
+        res, absres = residual(BV - V, V)
+        swept = sweeps and step > 0 and absres > far and res > tol and backups < max_iter
+        if swept:
+            # Value-iteration sweeps from the last policy's value: they correct the policy where
+            # it is far from optimal, fast at first; they stop once they slow down (then a
+            # Newton step is cheaper) or reach Newton's quadratic range.
+            for _ in range(MAX_SWEEP_CHUNKS):
+                n = min(SWEEP_CHUNK, max_iter - backups)
+                prev = res
+                for k in range(n):
+                    V = BV
+                    policy, BV = backup(V)
+                    backups += 1
+                res, absres = residual(BV - V, V)
+                if n < SWEEP_CHUNK or absres <= far or res > SWEEP_RATIO * prev:
+                    break
+        # Unrolled, the last update must be a Newton step: its derivative is the implicit one up
+        # to O(residual) whatever came before, while sweeps only shrink a derivative's error by gamma.
+        if res <= tol and (not unroll or (step > 0 and not swept)):
+            return backup.from_state_major(V), backups, step
         if step == MAX_NEWTON or backups >= max_iter:
             break
         # Inexact Newton: a relative residual of about the current one keeps the convergence
         # quadratic; the floor stays above what the Krylov solver can reach in floating point.
-        eta = min(0.1, max(res, 1e-13))
-        pi = torch.softmax(Q, dim=-1)
-        delta = solve_forward(mdp, pi, F.unsqueeze(-1), method=linear, tol=eta, max_iter=INNER_MAX_ITER,
-                              on_nonconvergence="ignore")
-        V = V + delta.squeeze(-1)
+        # Unrolled, the solve's backward (the same solver, same tolerance) carries the gradient:
+        # tight solves keep it exact.
+        # The solvers' tolerance is on the 2-norm, which lets the max-norm error be sqrt(S) larger.
+        eta = max(min(tol if unroll else res, ETA_MAX) / math.sqrt(mdp.num_states), 1e-13)
+        delta = solve_forward(mdp, policy(), (BV - V).T.unsqueeze(-1), method=linear, tol=eta,
+                              max_iter=INNER_MAX_ITER, on_nonconvergence="ignore")
+        V = V + delta.squeeze(-1).T
     _report(
         f"soft policy iteration did not converge: relative residual {res:.3g} > tol={tol} after {step} Newton "
         f"steps ({linear} linear solves) and {backups} Bellman backups (max_iter={max_iter}); raise max_iter or tol",
         on_nonconvergence,
     )
-    return V, backups
+    return backup.from_state_major(V), backups, step
 
 
 def _exact_soft_values(mdp: TabularMDP, r_sa: Tensor, depth: int) -> Tensor:
@@ -278,15 +429,14 @@ class _ImplicitSoftVI(torch.autograd.Function):
     @staticmethod
     def forward(ctx, r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method, method, linear_method, init):
         with torch.no_grad():
-            V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
-                                    linear_method=linear_method, init=init)
+            V, iters, newton = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
+                                            linear_method=linear_method, init=init)
         ctx.mdp, ctx.tol, ctx.method = mdp, tol, adjoint_method
         ctx.save_for_backward(r_sa, V)
-        ctx.iters = iters
-        return V, torch.tensor(iters)
+        return V, torch.tensor([iters, newton])
 
     @staticmethod
-    def backward(ctx, grad_V, _grad_iters):
+    def backward(ctx, grad_V, _grad_counts):
         r_sa, V = ctx.saved_tensors
         mdp = ctx.mdp
         with torch.no_grad():  # the policy at the fixed point, recomputed: forward-only calls never need it
@@ -352,8 +502,11 @@ def soft_value_iteration(
             for ``t = H-1 .. 0`` (``H - t`` steps to go; imitation's ``mce_partition_fh``).
             Gradients then flow by autograd through the ``H`` backups (exact); ``tol``,
             ``max_iter``, ``grad`` and ``adjoint_method`` do not apply.
-        method: on an MDP with cycles, ``"newton"`` (soft policy iteration) or ``"vi"`` (plain
-            soft value iteration); ``"auto"`` is ``"newton"``. Bounded depth is always exact.
+        method: on an MDP with cycles, ``"newton"`` (soft policy iteration with value-iteration
+            sweeps between its steps far from the fixed point), ``"pi"`` (plain soft policy
+            iteration: a Newton step after every backup) or ``"vi"`` (plain soft value
+            iteration); ``"auto"`` is ``"newton"`` (measured, docs/solvers.md). Bounded depth is
+            always exact.
         linear_method: the linear solver of the Newton steps (as ``adjoint_method``).
         init: a starting guess ``V0`` of shape ``V``'s (``reward``'s without the action axis),
             e.g. the solution for a nearby reward: Newton then starts from it (no warm-up sweeps)
@@ -375,8 +528,8 @@ def soft_value_iteration(
         raise ValueError(f"grad: expected 'implicit' or 'unroll', got {grad!r}")
     if max_iter < 1:
         raise ValueError(f"max_iter: expected >= 1, got {max_iter}")
-    if method not in ("auto", "newton", "vi"):
-        raise ValueError(f"method: expected 'auto', 'newton' or 'vi', got {method!r}")
+    if method not in ("auto", "newton", "pi", "vi"):
+        raise ValueError(f"method: expected 'auto', 'newton', 'pi' or 'vi', got {method!r}")
     for m in (linear_method, adjoint_method):
         choose_method(mdp, m)  # validates the name
     r_sa = _state_action_reward(mdp, reward, state_action)
@@ -390,17 +543,18 @@ def soft_value_iteration(
     init = _check_init(init, r_sa)
     if not (torch.is_grad_enabled() and r_sa.requires_grad):  # nothing to differentiate
         with torch.no_grad():
-            V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
-                                    linear_method=linear_method, init=init)
+            V, iters, newton = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
+                                            linear_method=linear_method, init=init)
     elif grad == "implicit":
-        V, iters = _ImplicitSoftVI.apply(r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method, method,
+        V, counts = _ImplicitSoftVI.apply(r_sa, mdp, tol, max_iter, on_nonconvergence, adjoint_method, method,
                                          linear_method, init)
-        iters = int(iters)
+        iters, newton = (int(x) for x in counts)
     else:
-        V, iters = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, unroll=True, method=method,
+        V, iters, newton = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, unroll=True, method=method,
                                 linear_method=linear_method, init=init)
     Q, log_policy = _outputs(mdp, r_sa, V)
-    return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=iters)
+    return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=iters,
+                        newton_steps=newton)
 
 
 def value_iteration(
