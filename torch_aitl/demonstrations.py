@@ -21,7 +21,7 @@ import torch
 
 from .mdp import TabularMDP, Tensor
 
-__all__ = ["Demonstrations", "inverse_cdf", "sample_trajectories", "discounted_feature_counts",
+__all__ = ["Demonstrations", "inverse_cdf", "sample_trajectories", "sample_feature_counts", "discounted_feature_counts",
            "save_demonstrations", "load_demonstrations"]
 
 
@@ -86,11 +86,106 @@ class Demonstrations:
 def inverse_cdf(probs: Tensor, u: Tensor) -> Tensor:
     """Sample indices from the rows of ``probs (N, K)`` given uniforms ``u (N,)`` in ``[0, 1)``."""
     cdf = probs.cumsum(-1)
-    total = cdf[:, -1:]
+    return _pick(cdf, _cap(cdf[:, -1:]), u)
+
+
+def _cap(total: Tensor) -> Tensor:
     # u can round up to 1 in float32: keep the target below the total, or a trailing zero-probability index wins.
-    target = torch.minimum(u.to(cdf.dtype).unsqueeze(-1) * total, torch.nextafter(total, torch.zeros_like(total)))
-    idx = torch.searchsorted(cdf, target.contiguous(), right=True)
-    return idx.squeeze(-1).clamp_max(probs.shape[-1] - 1)
+    return torch.nextafter(total, torch.zeros_like(total))
+
+
+def _pick(cdf: Tensor, cap: Tensor, u: Tensor) -> Tensor:
+    """:func:`inverse_cdf` on rows ``cdf (N, K)`` already summed, ``cap (N, 1)`` the number just below
+    each row's total: the number of ``cdf`` entries ``<= min(u * total, cap)`` (``searchsorted(...,
+    right=True)`` on a nondecreasing row), at most ``K - 1``."""
+    total = cdf[:, -1:]
+    target = torch.minimum(u.to(cdf.dtype).unsqueeze(-1) * total, cap)
+    return (cdf <= target).sum(-1).clamp_max_(cdf.shape[-1] - 1)
+
+
+def _check_rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, horizon: int, generator, uniforms,
+                   rows: int | None = None) -> tuple[Tensor, Tensor]:
+    """The validated ``starts (N,)`` and ``uniforms (N, horizon, 2)`` (drawn from ``generator`` if not given)."""
+    starts = torch.as_tensor(starts, device=mdp.device).long().reshape(-1)
+    N = starts.shape[0]
+    if horizon < 1:
+        raise ValueError(f"horizon: expected >= 1, got {horizon}")
+    if policy.shape[-2:] != (mdp.num_states, mdp.num_actions) or policy.dim() not in (2, 3):
+        raise ValueError(f"policy: expected (S, A) or (N, S, A) with S, A = {mdp.num_states}, {mdp.num_actions}, got {tuple(policy.shape)}")
+    if policy.dim() == 3 and policy.shape[0] != (N if rows is None else rows):
+        raise ValueError(f"policy: batched policy must have one row per start ({N}), got {policy.shape[0]}")
+    if N and (starts.min() < 0 or starts.max() >= mdp.num_states):
+        raise ValueError(f"starts: state indices must lie in [0, {mdp.num_states})")
+    if uniforms is None:
+        uniforms = torch.rand(N, horizon, 2, generator=generator, dtype=torch.float64, device=mdp.device)
+    elif uniforms.shape != (N, horizon, 2):
+        raise ValueError(f"uniforms: expected shape ({N}, {horizon}, 2), got {tuple(uniforms.shape)}")
+    return starts, uniforms
+
+
+def _rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, uniforms: Tensor, *, keep: bool, counts: bool,
+             which: Tensor | None = None) -> tuple[Demonstrations | None, Tensor | None]:
+    """The sampling loop (over time only): the trajectories (if ``keep``) and their discounted feature
+    counts ``(N, d)`` accumulated step by step (if ``counts``).
+
+    ``policy`` is ``(S, A)`` or ``(P, S, A)``; trajectory ``n`` follows row ``which[n]`` (default ``n``).
+    The cumulative sums of the policy's and the transitions' rows are taken once, not per step;
+    each step gathers rows of them (the same numbers :func:`inverse_cdf` would sum). Without terminal
+    states no step needs a mask. Memory: the inputs, ``O(N (A + K + d))`` per step, and the
+    trajectories ``(N, 2 H + 2)`` only if ``keep``.
+    """
+    N, H = uniforms.shape[:2]
+    S, A = mdp.num_states, mdp.num_actions
+    dev, dt = mdp.device, mdp.dtype
+    pcdf = policy.cumsum(-1).reshape(-1, A)  # (S, A) or (P S, A): row p * S + s
+    pcap = _cap(pcdf[:, -1:])
+    offset = None
+    if policy.dim() == 3:
+        offset = (torch.arange(N, device=dev) if which is None else which.to(dev).long()) * S
+    if mdp.is_sparse:
+        succ = mdp.next_states.reshape(S * A, -1)
+        tcdf = mdp.next_probs.cumsum(-1).reshape(S * A, -1)
+    else:
+        succ = None
+        tcdf = mdp.transitions.cumsum(-1).reshape(S * A, S)
+    tcap = _cap(tcdf[:, -1:])
+    terminal = mdp.terminal
+    ends = bool(terminal.any())  # else every trajectory runs the whole horizon
+    s = starts.clone()
+    alive = ~terminal[s] if ends else None
+    lengths = torch.zeros(N, dtype=torch.long, device=dev) if ends else torch.full((N,), H, dtype=torch.long, device=dev)
+    states = actions = None
+    if keep:
+        states = torch.full((N, H + 1), -1, dtype=torch.long, device=dev)
+        actions = torch.full((N, H), -1, dtype=torch.long, device=dev)
+        states[:, 0] = s
+    mu = None
+    if counts:
+        phi = mdp.features_masked
+        disc = mdp.gamma ** torch.arange(H, dtype=dt, device=dev)
+        mu = torch.zeros(N, phi.shape[1], dtype=dt, device=dev)
+    for t in range(H):
+        if counts:  # the weight gamma^t (0 once stopped) times phi(s_t): discounted_feature_counts' products, in order
+            w = disc[t] * alive.to(dt) if ends else disc[t].expand(N)
+            mu = mu + w.unsqueeze(-1) * phi.index_select(0, s)
+        row = s if offset is None else offset + s
+        a = _pick(pcdf.index_select(0, row), pcap.index_select(0, row), uniforms[:, t, 0])
+        sa = s * A + a
+        j = _pick(tcdf.index_select(0, sa), tcap.index_select(0, sa), uniforms[:, t, 1])
+        s_next = j if succ is None else succ.view(-1).index_select(0, sa * succ.shape[1] + j)
+        if ends:
+            if keep:
+                actions[:, t] = torch.where(alive, a, -1)
+                states[:, t + 1] = torch.where(alive, s_next, -1)
+            lengths += alive
+            s = torch.where(alive, s_next, s)
+            alive = alive & ~terminal[s]
+        else:
+            if keep:
+                actions[:, t] = a
+                states[:, t + 1] = s_next
+            s = s_next
+    return (Demonstrations(states, actions, lengths) if keep else None), mu
 
 
 def sample_trajectories(
@@ -114,54 +209,67 @@ def sample_trajectories(
     Returns:
         :class:`Demonstrations` with ``N`` trajectories.
     """
-    starts = torch.as_tensor(starts, device=mdp.device).long().reshape(-1)
-    N = starts.shape[0]
-    if horizon < 1:
-        raise ValueError(f"horizon: expected >= 1, got {horizon}")
-    if policy.shape[-2:] != (mdp.num_states, mdp.num_actions) or policy.dim() not in (2, 3):
-        raise ValueError(f"policy: expected (S, A) or (N, S, A) with S, A = {mdp.num_states}, {mdp.num_actions}, got {tuple(policy.shape)}")
-    if policy.dim() == 3 and policy.shape[0] != N:
-        raise ValueError(f"policy: batched policy must have one row per start ({N}), got {policy.shape[0]}")
-    if N and (starts.min() < 0 or starts.max() >= mdp.num_states):
-        raise ValueError(f"starts: state indices must lie in [0, {mdp.num_states})")
-    if uniforms is None:
-        uniforms = torch.rand(N, horizon, 2, generator=generator, dtype=torch.float64, device=mdp.device)
-    elif uniforms.shape != (N, horizon, 2):
-        raise ValueError(f"uniforms: expected shape ({N}, {horizon}, 2), got {tuple(uniforms.shape)}")
-    rows = torch.arange(N, device=mdp.device)
-    states = torch.full((N, horizon + 1), -1, dtype=torch.long, device=mdp.device)
-    actions = torch.full((N, horizon), -1, dtype=torch.long, device=mdp.device)
-    lengths = torch.zeros(N, dtype=torch.long, device=mdp.device)
-    s = starts.clone()
-    states[:, 0] = s
-    alive = ~mdp.terminal[s]
-    for t in range(horizon):
-        pi_s = policy[s] if policy.dim() == 2 else policy[rows, s]  # (N, A)
-        a = inverse_cdf(pi_s, uniforms[:, t, 0])
-        if mdp.is_sparse:
-            nxt = mdp.next_states[s, a]  # (N, K)
-            s_next = nxt.gather(-1, inverse_cdf(mdp.next_probs[s, a], uniforms[:, t, 1]).unsqueeze(-1)).squeeze(-1)
-        else:
-            s_next = inverse_cdf(mdp.transitions[s, a], uniforms[:, t, 1])
-        actions[:, t] = torch.where(alive, a, -1)
-        states[:, t + 1] = torch.where(alive, s_next, -1)
-        lengths += alive.long()
-        s = torch.where(alive, s_next, s)
-        alive = alive & ~mdp.terminal[s]
-    return Demonstrations(states, actions, lengths)
+    starts, uniforms = _check_rollout(mdp, policy, starts, horizon, generator, uniforms)
+    demos, _ = _rollout(mdp, policy, starts, uniforms, keep=True, counts=False)
+    return demos
+
+
+def sample_feature_counts(
+    mdp: TabularMDP,
+    policy: Tensor,
+    starts: Tensor,
+    *,
+    horizon: int,
+    generator: torch.Generator | None = None,
+    uniforms: Tensor | None = None,
+    which: Tensor | None = None,
+    keep: bool = False,
+) -> tuple[Tensor, Demonstrations | None]:
+    """:func:`sample_trajectories` and :func:`discounted_feature_counts` in one pass, without storing
+    the trajectories unless ``keep``: the same draws (trajectory for trajectory) and the same counts.
+
+    The counts are summed while sampling, ``mu += gamma^t phi(s_t)`` step by step, so the memory is
+    ``O(N (A + K + d))`` beyond the inputs whatever the horizon (storing them takes ``16 N (H + 1)``
+    bytes and :func:`discounted_feature_counts` another ``8 N H d``).
+
+    Args:
+        policy: ``(S, A)``; or ``(P, S, A)`` with trajectory ``n`` following row ``which[n]``
+            (``which (N,)``; default: ``P = N`` and row ``n``).
+        starts, horizon, generator, uniforms: as for :func:`sample_trajectories`.
+        keep: also return the trajectories (else ``None``).
+
+    Returns:
+        ``mu (N, d)`` and the :class:`Demonstrations` (or ``None``).
+    """
+    if which is not None:
+        which = torch.as_tensor(which, device=mdp.device).long().reshape(-1)
+        if policy.dim() != 3 or which.shape[0] != torch.as_tensor(starts).reshape(-1).shape[0]:
+            raise ValueError(f"which: expected one policy row (N,) per start with a policy (P, S, A), "
+                             f"got which {tuple(which.shape)} and policy {tuple(policy.shape)}")
+        if which.numel() and (which.min() < 0 or which.max() >= policy.shape[0]):
+            raise ValueError(f"which: policy rows must lie in [0, {policy.shape[0]})")
+    starts, uniforms = _check_rollout(mdp, policy, starts, horizon, generator, uniforms,
+                                      rows=None if which is None else policy.shape[0])
+    demos, mu = _rollout(mdp, policy, starts, uniforms, keep=keep, counts=True, which=which)
+    return mu, demos
 
 
 def discounted_feature_counts(mdp: TabularMDP, demos: Demonstrations) -> Tensor:
     """``mu^xi = sum_{tau < L} gamma^tau phi(s_tau)`` for each trajectory (terminals count 0).
 
+    Summed step by step (``O(N d)`` memory, not the ``(N, H, d)`` of all the steps' features at once).
+
     Returns:
         ``(N, d)``.
     """
     mask = demos.mask
-    s = demos.states[:, :-1].clamp_min(0)
+    phi = mdp.features_masked
     disc = mdp.gamma ** torch.arange(demos.horizon, dtype=mdp.dtype, device=mdp.device)
-    w = disc * mask.to(mdp.dtype)  # (N, H)
-    return torch.einsum("nh,nhd->nd", w, mdp.features_masked[s])
+    mu = torch.zeros(len(demos), phi.shape[1], dtype=mdp.dtype, device=mdp.device)
+    for t in range(demos.horizon):
+        w = disc[t] * mask[:, t].to(mdp.dtype)
+        mu = mu + w.unsqueeze(-1) * phi.index_select(0, demos.states[:, t].clamp_min(0))
+    return mu
 
 
 def save_demonstrations(path, demos: Demonstrations) -> None:

@@ -34,7 +34,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .demonstrations import Demonstrations, discounted_feature_counts, inverse_cdf, sample_trajectories
+from .demonstrations import Demonstrations, inverse_cdf, sample_feature_counts
 from .config import CURRICULUM_AGGREGATES, CURRICULUM_VARIANTS, AssistiveConfig, CurriculumConfig, SyntheticConfig
 from .evaluation import occupancy_from, start_occupancies
 from .learners import Learner, learning_rate, policy_stats, project_ball
@@ -48,6 +48,9 @@ __all__ = [
 ]
 
 TEACHERS = ("agnostic", "assistive", "synthetic", "blackbox", "curriculum")
+#: Bytes of uniforms an expert pool draws at a time (:meth:`Teacher._expert_pool`): its memory
+#: beyond the pool itself is about this, whatever the number of runs, candidates and the horizon.
+POOL_CHUNK_BYTES = 64 << 20
 
 
 class RunStreams:
@@ -179,23 +182,47 @@ class Teacher:
     def _expert_demos(self, starts: Tensor, u: Tensor) -> tuple[Tensor, Tensor | None]:
         """Fresh expert trajectories from ``starts (N,)`` with uniforms ``u (N, H, 2)``: their feature
         counts ``(N, d)`` and, when the context asks for them, occupancies ``(N, S)`` (else ``None``)."""
-        demos = sample_trajectories(self.ctx.mdp, self.ctx.target.expert_policy, starts, horizon=self.ctx.horizon, uniforms=u)
-        rho = None if self.ctx.occupancy is None else self.ctx.occupancy(self.ctx.mdp, demos)
-        return discounted_feature_counts(self.ctx.mdp, demos), rho
+        occ = self.ctx.occupancy
+        mu, demos = sample_feature_counts(self.ctx.mdp, self.ctx.target.expert_policy, starts, horizon=self.ctx.horizon,
+                                          uniforms=u, keep=occ is not None)
+        return mu, None if occ is None else occ(self.ctx.mdp, demos)
 
-    def _expert_pool(self, per_start: int) -> tuple[Demonstrations, Tensor, Tensor | None]:
+    def _expert_pool(self, per_start: int, *, trajectories: bool = False
+                     ) -> tuple[tuple[Tensor, Tensor] | None, Tensor, Tensor | None]:
         """``per_start`` expert rollouts from every candidate start state, for every run, drawn once from
-        the run's stream: the trajectories (``R K M`` rows, ordered run, start, rollout), their feature
-        counts ``(R, K, M, d)`` and occupancies ``(R, K, M, S)`` (``None`` unless the context asks)."""
+        the run's stream: their feature counts ``(R, K, M, d)``, occupancies ``(R, K, M, S)`` (``None``
+        unless the context asks) and, if ``trajectories``, the trajectories as ``sa (R, K M, H)``
+        (``s_tau * A + a_tau``, 0 in padding) and ``lengths (R, K M)`` (else ``None``).
+
+        Drawn in chunks of :data:`POOL_CHUNK_BYTES` of uniforms (the next rows of every run's stream:
+        the same numbers as one draw), each summed while sampling (:func:`sample_feature_counts`), so
+        the memory is the outputs plus one chunk, not every trajectory (``R K M (H + 1)`` states).
+        """
         ctx = self.ctx
-        K, R, H = ctx.start_states, self.runs, ctx.horizon
-        starts = K.repeat_interleave(per_start)  # (K*M,)
-        u = ctx.streams.uniform(starts.numel(), H, 2)  # (R, K*M, H, 2)
-        demos = sample_trajectories(ctx.mdp, ctx.target.expert_policy, starts.repeat(R), horizon=H,
-                                    uniforms=u.reshape(-1, H, 2))
-        mu = discounted_feature_counts(ctx.mdp, demos).reshape(R, len(K), per_start, -1)
-        rho = None if ctx.occupancy is None else ctx.occupancy(ctx.mdp, demos).reshape(R, len(K), per_start, -1)
-        return demos, mu, rho
+        mdp, K, R, H = ctx.mdp, ctx.start_states, self.runs, ctx.horizon
+        starts = K.repeat_interleave(per_start)  # (P,) with P = K*M
+        P, d = starts.numel(), mdp.num_features
+        z = dict(dtype=mdp.dtype, device=mdp.device)
+        mu = torch.empty(R, P, d, **z)
+        rho = None if ctx.occupancy is None else torch.empty(R, P, mdp.num_states, **z)
+        sa = torch.zeros(R, P, H, dtype=torch.long, device=mdp.device) if trajectories else None
+        lengths = torch.zeros(R, P, dtype=torch.long, device=mdp.device) if trajectories else None
+        rows = max(1, POOL_CHUNK_BYTES // (16 * R * H))  # rows of every run per chunk: 2 float64 per step
+        for a in range(0, P, rows):
+            b = min(P, a + rows)
+            u = ctx.streams.uniform(b - a, H, 2)  # (R, b - a, H, 2): the next rows of each run's stream
+            mu_c, demos = sample_feature_counts(mdp, ctx.target.expert_policy, starts[a:b].repeat(R), horizon=H,
+                                                uniforms=u.reshape(-1, H, 2), keep=trajectories or rho is not None)
+            mu[:, a:b] = mu_c.reshape(R, b - a, d)
+            if rho is not None:
+                rho[:, a:b] = ctx.occupancy(mdp, demos).reshape(R, b - a, -1)
+            if trajectories:
+                code = demos.states[:, :-1].clamp_min(0) * mdp.num_actions + demos.actions.clamp_min(0)
+                sa[:, a:b] = code.reshape(R, b - a, H)
+                lengths[:, a:b] = demos.lengths.reshape(R, b - a)
+        pool = (sa, lengths) if trajectories else None
+        shape = (R, len(K), per_start, -1)
+        return pool, mu.reshape(shape), None if rho is None else rho.reshape(shape)
 
     def state_dict(self) -> dict:
         return {}
@@ -473,10 +500,8 @@ class CurriculumTeacher(Teacher):
             raise ValueError(f"teacher.demos_per_start: expected an integer >= 1, got {demos_per_start!r}")
         self.variant, self.aggregate = variant, aggregate
         mdp, K, R, A = ctx.mdp, ctx.start_states, self.runs, ctx.mdp.num_actions
-        demos, self.mu_pool, self.rho_pool = self._expert_pool(demos_per_start)  # (R, K, M, d), (R, K, M, S)
-        P = len(K) * demos_per_start
-        self._sa = (demos.states[:, :-1].clamp_min(0) * A + demos.actions.clamp_min(0)).reshape(R, P, -1)
-        self._mask = demos.mask.reshape(R, P, -1)
+        (self._sa, lengths), self.mu_pool, self.rho_pool = self._expert_pool(demos_per_start, trajectories=True)
+        self._mask = torch.arange(ctx.horizon, device=lengths.device) < lengths.unsqueeze(-1)  # (R, P, H)
         # The expert does not change: its log-likelihood of every candidate, once.
         log_e = _log(ctx.target.expert_policy).expand(R, -1, -1)
         self._ell_expert = trajectory_log_likelihood(log_e, self._sa, self._mask)  # (R, P)
@@ -571,10 +596,10 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
         mdp, R, n, H = self.ctx.mdp, self.runs, self.rollouts, self.ctx.horizon
         u = self.ctx.streams.uniform(n, 1 + 2 * H)  # (R, n, 1 + 2H)
         starts = inverse_cdf(mdp.initial.expand(R * n, -1), u[..., 0].reshape(-1))
-        # One policy row per rollout (a copy, R n S A numbers): sample_trajectories takes (N, S, A).
-        demos = sample_trajectories(mdp, policy.repeat_interleave(n, 0), starts, horizon=H,
-                                    uniforms=u[..., 1:].reshape(R * n, H, 2))
-        mu = discounted_feature_counts(mdp, demos).reshape(R, n, -1).sum(1)
+        which = torch.arange(R, device=starts.device).repeat_interleave(n)  # rollout -> its run's policy row
+        mu, _ = sample_feature_counts(mdp, policy, starts, horizon=H, uniforms=u[..., 1:].reshape(R * n, H, 2),
+                                      which=which)
+        mu = mu.reshape(R, n, -1).sum(1)
         hist = torch.zeros(R, mdp.num_states, dtype=mdp.dtype, device=mdp.device)
         hist.scatter_add_(1, starts.reshape(R, n), torch.ones(R, n, dtype=mdp.dtype, device=mdp.device))
         return mu, hist
