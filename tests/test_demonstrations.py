@@ -14,6 +14,7 @@ from torch_aitl import (
     sample_trajectories,
     save_demonstrations,
 )
+from torch_aitl.demonstrations import sample_feature_counts
 
 TERMINAL = 5
 
@@ -348,3 +349,63 @@ def test_load_rejects_malformed_files(tmp_path):
     (tmp_path / "i.npz").write_text("not an archive")
     with pytest.raises(ValueError):
         load_demonstrations(tmp_path / "i.npz")
+
+
+# ------------------------------------------------------------- feature counts summed while sampling
+
+
+def _slow_counts(mdp, trajectories, H):
+    """``sum_t gamma^t phi(s_t)`` over each reference trajectory's (state, action) steps, in Python."""
+    phi = mdp.features_masked
+    out = torch.zeros(len(trajectories), phi.shape[1], dtype=phi.dtype)
+    for n, (states, actions) in enumerate(trajectories):
+        for t in range(len(actions)):
+            out[n] += mdp.gamma**t * phi[states[t]]
+    return out
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+@pytest.mark.parametrize("policy_kind", ["shared", "per_trajectory", "rows"])
+@pytest.mark.parametrize("ends", [True, False])
+def test_streamed_counts_are_the_stored_trajectories_counts(sparse, policy_kind, ends):
+    """sample_feature_counts draws what sample_trajectories draws (the loop reference's trajectories)
+    and sums, step by step, exactly discounted_feature_counts of them (the same products, in order):
+    with terminal states and on an MDP whose trajectories never end (every one runs the horizon)."""
+    mdp = small_mdp(sparse=sparse)
+    if not ends:  # no terminal state: state 5 becomes an ordinary state with cycles
+        T = mdp.dense_transitions().clone()
+        T[TERMINAL] = torch.softmax(torch.randn(3, 6, generator=torch.Generator().manual_seed(9)), -1)
+        mdp = TabularMDP(T, mdp.features, mdp.gamma, mdp.initial)
+    g = torch.Generator().manual_seed(4)
+    N, H = 60, 9
+    starts = torch.randint(0, 5, (N,), generator=g)
+    u = torch.rand(N, H, 2, generator=g)
+    which = None
+    if policy_kind == "shared":
+        pi = policy_with_zeros()
+    elif policy_kind == "per_trajectory":
+        pi = torch.softmax(torch.randn(N, 6, 3, generator=g), -1)
+    else:  # 3 policies, each trajectory following one of them (no (N, S, A) copy)
+        pi = torch.softmax(torch.randn(3, 6, 3, generator=g), -1)
+        which = torch.randint(0, 3, (N,), generator=g)
+    mu, kept = sample_feature_counts(mdp, pi, starts, horizon=H, uniforms=u, which=which, keep=True)
+    mu_only, none = sample_feature_counts(mdp, pi, starts, horizon=H, uniforms=u, which=which)
+    assert none is None and torch.equal(mu, mu_only)
+    full = pi if which is None else pi[which]  # the same policies, one row per trajectory
+    demos = sample_trajectories(mdp, full, starts, horizon=H, uniforms=u)
+    for k in ("states", "actions", "lengths"):
+        assert torch.equal(getattr(kept, k), getattr(demos, k)), k
+    assert torch.equal(mu, discounted_feature_counts(mdp, demos))
+    ref = reference_sample(mdp, full, starts, u)
+    assert [len(a) for _, a in ref] == demos.lengths.tolist()
+    assert (demos.lengths < H).any() == ends
+    torch.testing.assert_close(mu, _slow_counts(mdp, ref, H), rtol=1e-12, atol=1e-12)
+
+
+def test_streamed_counts_reject_bad_policy_rows():
+    mdp = small_mdp()
+    pi = torch.softmax(torch.randn(3, 6, 3), -1)
+    with pytest.raises(ValueError, match="which: policy rows must lie in"):
+        sample_feature_counts(mdp, pi, torch.zeros(4, dtype=torch.long), horizon=3, which=torch.tensor([0, 1, 2, 3]))
+    with pytest.raises(ValueError, match="which: expected one policy row"):
+        sample_feature_counts(mdp, pi, torch.zeros(4, dtype=torch.long), horizon=3, which=torch.tensor([0, 1]))

@@ -144,3 +144,115 @@ def test_every_learner_kind_refreshes_in_one_batch_with_the_same_numbers_as_alon
         torch.testing.assert_close(b.stats.policy, a.stats.policy, atol=1e-12, rtol=0)
         torch.testing.assert_close(b.stats.value, a.stats.value, atol=1e-12, rtol=0)
         torch.testing.assert_close(b.params, a.params, atol=0, rtol=0)
+
+
+# ------------------------------------------------------- warm-started soft VI on MDPs with cycles
+
+
+def _cyclic_world(S=40, seed=0):
+    """A random sparse MDP with cycles and no terminal state (soft VI by Newton), and a reward to report."""
+    from conftest import random_mdp
+
+    mdp = random_mdp(S=S, A=3, d=4, gamma=0.95, seed=seed, sparse=True)
+    return mdp, mdp.features_masked @ torch.tensor([1.0, -0.5, 0.3, 0.2])
+
+
+def _counting_soft_vi(monkeypatch):
+    """Record the Bellman backups of every soft VI the learners run."""
+    import torch_aitl.learners as learners
+
+    backups = []
+    solve = learners.soft_value_iteration
+
+    def counted(*args, **kwargs):
+        out = solve(*args, **kwargs)
+        backups.append(out.iterations)
+        return out
+
+    monkeypatch.setattr(learners, "soft_value_iteration", counted)
+    return backups
+
+
+def _choices(mdp, steps, R, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return [(torch.randint(0, mdp.num_states, (R,), generator=g), 5 * torch.rand(R, mdp.num_features, generator=g))
+            for _ in range(steps)]
+
+
+def test_warm_started_learner_equals_cold_started_within_tolerance_in_fewer_backups(monkeypatch):
+    """Each refresh starts soft VI from the last values extrapolated by mu (dV/dlambda): the same
+    policies and feature expectations as solving from scratch, to the solver's tolerance, and
+    fewer backups in all."""
+    mdp, r_eval = _cyclic_world()
+    backups = _counting_soft_vi(monkeypatch)
+    learner = SequentialMCEIRL(mdp, torch.zeros(3, 4), eta=0.05, eval_reward=r_eval)
+    warm_backups = cold_backups = 0
+    for starts, mu_xi in _choices(mdp, 12, 3):
+        backups.clear()
+        learner.step(starts, mu_xi)
+        warm_backups += sum(backups)
+        backups.clear()
+        cold = policy_stats(mdp, learner.reward(), r_eval)
+        cold_backups += sum(backups)
+        torch.testing.assert_close(learner.stats.policy, cold.policy, rtol=0, atol=1e-10)
+        torch.testing.assert_close(learner.stats.mu, cold.mu, rtol=1e-9, atol=0)
+        torch.testing.assert_close(learner.stats.value, cold.value, rtol=1e-9, atol=0)
+        torch.testing.assert_close(learner.stats.V, cold.V, rtol=1e-11, atol=0)
+    assert warm_backups < cold_backups / 2, (warm_backups, cold_backups)
+
+
+def test_a_resumed_cyclic_learner_continues_bit_for_bit(tmp_path, monkeypatch):
+    """The warm start travels in the state dict: a learner loaded from it (through torch.save and a
+    weights-only load, as checkpoints are) re-solves from the saved values, gets them back
+    unchanged without one Newton step, and continues exactly as the uninterrupted learner."""
+    mdp, r_eval = _cyclic_world(seed=2)
+    choices = _choices(mdp, 8, 2, seed=3)
+    lam1 = torch.randn(2, 4, generator=torch.Generator().manual_seed(4))
+    full = SequentialMCEIRL(mdp, lam1, eta=0.05, eval_reward=r_eval)
+    cut = SequentialMCEIRL(mdp, lam1, eta=0.05, eval_reward=r_eval)
+    for i, (starts, mu_xi) in enumerate(choices):
+        full.step(starts, mu_xi)
+        if i < 4:
+            cut.step(starts, mu_xi)
+    state = cut.state_dict()
+    assert set(state) == {"lam", "lam_sum", "t", "V"}
+    torch.save(state, tmp_path / "learner.pt")
+    state = torch.load(tmp_path / "learner.pt", weights_only=True)
+    backups = _counting_soft_vi(monkeypatch)
+    resumed = SequentialMCEIRL(mdp, lam1, eta=0.05, eval_reward=r_eval)
+    backups.clear()
+    resumed.load_state_dict(state)
+    assert backups == [1]  # one backup: the saved values already solve the saved parameters
+    for k in ("policy", "mu", "value", "V"):
+        assert torch.equal(getattr(resumed.stats, k), getattr(cut.stats, k)), k
+    for starts, mu_xi in choices[4:]:
+        resumed.step(starts, mu_xi)
+    assert torch.equal(resumed.lam, full.lam) and torch.equal(resumed.lam_sum, full.lam_sum)
+    for k in ("policy", "mu", "value", "V"):
+        assert torch.equal(getattr(resumed.stats, k), getattr(full.stats, k)), k
+
+
+def test_on_the_car_world_nothing_is_warm_started_or_saved():
+    """Bounded depth: the solve is exact from nothing, so there is no warm start and the state dict
+    (checkpoints) is what it was."""
+    world = make_car_world(seed=0)
+    learner = SequentialMCEIRL(world.mdp, torch.zeros(2, 10), eta=0.5, eval_reward=world.reward())
+    learner.step(world.start_states[[0, 3]], torch.rand(2, 10))
+    assert learner.stats.V is None and learner.warm_start() is None
+    assert set(learner.state_dict()) == {"lam", "lam_sum", "t"}
+
+
+def test_linear_warm_start_round_trips_and_matches_cold_solves():
+    from torch_aitl.learners import LinearWarmStart
+
+    mdp, _ = _cyclic_world(seed=5)
+    solve = LinearWarmStart(mdp)
+    lam = torch.randn(2, 4, generator=torch.Generator().manual_seed(6))
+    for _ in range(3):
+        lam = lam + 0.05 * torch.randn(2, 4, generator=torch.Generator().manual_seed(7))
+        st = solve(lam)
+        torch.testing.assert_close(st.mu, policy_stats(mdp, lam @ mdp.features_masked.T).mu, rtol=1e-9, atol=0)
+    again = LinearWarmStart(mdp)
+    again.load_state_dict(solve.state_dict())
+    nxt = lam + 0.01
+    assert torch.equal(again(nxt).mu, solve(nxt).mu)

@@ -118,3 +118,66 @@ def test_run_streams_do_not_depend_on_the_batch():
 def test_unknown_teacher_is_an_error():
     with pytest.raises(ValueError, match="teacher.name"):
         _exp("oracle")
+
+
+# ---------------------------------------------------------------- expert pools in bounded memory
+
+
+def _grid_file(tmp_path, n=4):
+    """A small gridworld with cycles and no terminal state, as an npz world (horizon 20)."""
+    import numpy as np
+
+    from torch_aitl.envs.gridworld import make_gridworld
+    from torch_aitl.io import save_mdp
+
+    world = make_gridworld(n, gamma=0.9, seed=0)
+    path = tmp_path / "grid.npz"
+    save_mdp(path, world.mdp)
+    arrays = dict(np.load(path))
+    np.savez(path, **arrays, true_weights=np.linspace(-1, 1, world.mdp.num_features), horizon=np.array(20))
+    return path
+
+
+@pytest.mark.parametrize("teacher", ["assistive", "curriculum"])
+def test_a_pool_drawn_in_chunks_is_the_pool_drawn_at_once(tmp_path, monkeypatch, teacher):
+    """The pool is drawn a chunk of rows at a time (here one row of every run per chunk), summing the
+    counts while sampling: the same numbers as drawing every run's uniforms at once and counting
+    the stored trajectories, and the run streams end where one draw leaves them. Every chunk draws
+    at most POOL_CHUNK_BYTES of uniforms (16 R H bytes per row of every run)."""
+    import torch_aitl.teachers as teachers
+    from torch_aitl.demonstrations import demo_occupancies, discounted_feature_counts, sample_trajectories
+
+    cfg = {"env": {"name": "npz", "path": str(_grid_file(tmp_path))}, "runs": 3, "steps": 4, "seed": 3,
+           "teacher": {"name": teacher, "demos_per_start": 2}}
+    drawn = []
+    draw = teachers.RunStreams.uniform
+
+    def recorded(self, *shape):
+        out = draw(self, *shape)
+        drawn.append(out.numel() * out.element_size())
+        return out
+
+    exp = build_experiment(cfg)
+    ctx, R, H = exp.teacher.ctx, exp.runs, exp.world.horizon
+    monkeypatch.setattr(teachers, "POOL_CHUNK_BYTES", 16 * R * H)  # one row of every run per chunk
+    monkeypatch.setattr(teachers.RunStreams, "uniform", recorded)
+    streams = RunStreams(3, exp.run_ids)
+    ctx.streams, ctx.occupancy = streams, demo_occupancies
+    pool, mu, rho = exp.teacher._expert_pool(2, trajectories=True)
+    K = ctx.start_states
+    P = len(K) * 2
+    assert len(drawn) == P and max(drawn) <= teachers.POOL_CHUNK_BYTES
+
+    ref_streams = RunStreams(3, exp.run_ids)
+    u = draw(ref_streams, P, H, 2)  # (R, P, H, 2) at once
+    demos = sample_trajectories(ctx.mdp, ctx.target.expert_policy, K.repeat_interleave(2).repeat(R), horizon=H,
+                                uniforms=u.reshape(-1, H, 2))
+    assert torch.equal(mu, discounted_feature_counts(ctx.mdp, demos).reshape(R, len(K), 2, -1))
+    assert torch.equal(rho, demo_occupancies(ctx.mdp, demos).reshape(R, len(K), 2, -1))
+    sa, lengths = pool
+    A = ctx.mdp.num_actions
+    code = demos.states[:, :-1].clamp_min(0) * A + demos.actions.clamp_min(0)
+    assert torch.equal(sa, code.reshape(R, P, H)) and torch.equal(lengths, demos.lengths.reshape(R, P))
+    assert (lengths == H).all()  # no terminal state: every rollout runs the horizon
+    for a, b in zip(streams.state_dict(), ref_streams.state_dict()):
+        assert torch.equal(a, b)

@@ -184,3 +184,42 @@ def test_score_pool_with_one_eta_per_run_equals_each_run_scored_with_its_float()
     got = score_pool(mu_pi, pool, gap, eta)
     for r in range(R):
         torch.testing.assert_close(got[r], score_pool(mu_pi[r:r + 1], pool[r:r + 1], gap[r:r + 1], float(eta[r]))[0])
+
+
+def test_on_a_world_with_cycles_the_estimates_warm_start_travels_in_the_state(tmp_path, monkeypatch):
+    """With cycles each fit's soft VI starts from the last solve's values (the teacher's state): a
+    teacher loaded from its state dict continues bit for bit, and the warm-started estimates equal
+    cold-started ones to the solver's tolerance."""
+    from test_teachers import _grid_file
+
+    import torch_aitl.learners as learners
+
+    # fit_lr 0.1: at the default 0.5 this world's estimate is unstable (the gradient ascent
+    # oscillates), amplifying any rounding difference; a stable one is what the comparison needs.
+    cfg = {**_cfg(fit_lr=0.1), "env": {"name": "npz", "path": str(_grid_file(tmp_path))}}
+    full = build_experiment(cfg)
+    rows = [full.step() for _ in range(5)]
+    first = build_experiment(cfg)
+    for _ in range(2):
+        first.step()
+    tstate = first.teacher.state_dict()
+    assert {"warm_lam", "warm_V"} <= set(tstate)
+    state = (first.learner.state_dict(), tstate, first.teacher.ctx.streams.state_dict(), first.t)
+    torch.save(state, tmp_path / "state.pt")
+    state = torch.load(tmp_path / "state.pt", weights_only=True)
+    resumed = build_experiment(cfg)
+    resumed.learner.load_state_dict(state[0])
+    resumed.teacher.load_state_dict(state[1])
+    resumed.teacher.ctx.streams.load_state_dict(state[2])
+    resumed.t = state[3]
+    for t in range(2, 5):
+        row = resumed.step()
+        for k in ("task", "lambda_dist", "eta_hat", "lambda_hat_dist", "objective"):
+            assert torch.equal(row[k], rows[t][k]), (t, k)
+
+    monkeypatch.setattr(learners.LinearWarmStart, "guess", lambda self, lam: None)  # every solve from scratch
+    cold = build_experiment(cfg)
+    for row in rows:
+        cold_row = cold.step()
+        assert torch.equal(cold_row["task"], row["task"])
+        torch.testing.assert_close(cold_row["lambda_hat_dist"], row["lambda_hat_dist"], rtol=1e-9, atol=0)

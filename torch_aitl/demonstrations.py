@@ -98,9 +98,20 @@ def _pick(cdf: Tensor, cap: Tensor, u: Tensor) -> Tensor:
     """:func:`inverse_cdf` on rows ``cdf (N, K)`` already summed, ``cap (N, 1)`` the number just below
     each row's total: the number of ``cdf`` entries ``<= min(u * total, cap)`` (``searchsorted(...,
     right=True)`` on a nondecreasing row), at most ``K - 1``."""
-    total = cdf[:, -1:]
-    target = torch.minimum(u.to(cdf.dtype).unsqueeze(-1) * total, cap)
+    target = torch.minimum(u.to(cdf.dtype).unsqueeze(-1) * cdf[:, -1:], cap)
     return (cdf <= target).sum(-1).clamp_max_(cdf.shape[-1] - 1)
+
+
+def _table(probs: Tensor) -> Tensor:
+    """``(M, K + 1)``: the cumulative sums of the rows of ``probs (..., K)`` and, last, each row's :func:`_cap`."""
+    cdf = probs.cumsum(-1).reshape(-1, probs.shape[-1])
+    return torch.cat([cdf, _cap(cdf[:, -1:])], dim=-1)
+
+
+def _draw(table: Tensor, rows: Tensor, u: Tensor) -> Tensor:
+    """:func:`inverse_cdf` of rows ``rows (N,)`` of a :func:`_table` with uniforms ``u (N,)``: one gather."""
+    g = table.index_select(0, rows)
+    return _pick(g[:, :-1], g[:, -1:], u)
 
 
 def _check_rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, horizon: int, generator, uniforms,
@@ -137,18 +148,16 @@ def _rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, uniforms: Tensor, 
     N, H = uniforms.shape[:2]
     S, A = mdp.num_states, mdp.num_actions
     dev, dt = mdp.device, mdp.dtype
-    pcdf = policy.cumsum(-1).reshape(-1, A)  # (S, A) or (P S, A): row p * S + s
-    pcap = _cap(pcdf[:, -1:])
+    ptab = _table(policy)  # (S, A + 1) or (P S, A + 1): row p * S + s
     offset = None
     if policy.dim() == 3:
         offset = (torch.arange(N, device=dev) if which is None else which.to(dev).long()) * S
     if mdp.is_sparse:
-        succ = mdp.next_states.reshape(S * A, -1)
-        tcdf = mdp.next_probs.cumsum(-1).reshape(S * A, -1)
+        K = mdp.next_states.shape[-1]
+        succ = mdp.next_states.reshape(-1)
+        ttab = _table(mdp.next_probs)  # (S A, K + 1)
     else:
-        succ = None
-        tcdf = mdp.transitions.cumsum(-1).reshape(S * A, S)
-    tcap = _cap(tcdf[:, -1:])
+        succ, ttab = None, _table(mdp.transitions)  # (S A, S + 1)
     terminal = mdp.terminal
     ends = bool(terminal.any())  # else every trajectory runs the whole horizon
     s = starts.clone()
@@ -166,13 +175,12 @@ def _rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, uniforms: Tensor, 
         mu = torch.zeros(N, phi.shape[1], dtype=dt, device=dev)
     for t in range(H):
         if counts:  # the weight gamma^t (0 once stopped) times phi(s_t): discounted_feature_counts' products, in order
-            w = disc[t] * alive.to(dt) if ends else disc[t].expand(N)
-            mu = mu + w.unsqueeze(-1) * phi.index_select(0, s)
-        row = s if offset is None else offset + s
-        a = _pick(pcdf.index_select(0, row), pcap.index_select(0, row), uniforms[:, t, 0])
-        sa = s * A + a
-        j = _pick(tcdf.index_select(0, sa), tcap.index_select(0, sa), uniforms[:, t, 1])
-        s_next = j if succ is None else succ.view(-1).index_select(0, sa * succ.shape[1] + j)
+            f = phi.index_select(0, s)
+            mu = mu.add_(f.mul_((disc[t] * alive.to(dt)).unsqueeze(-1) if ends else disc[t]))
+        a = _draw(ptab, s if offset is None else offset + s, uniforms[:, t, 0])
+        sa = torch.add(a, s, alpha=A)
+        j = _draw(ttab, sa, uniforms[:, t, 1])
+        s_next = j if succ is None else succ.index_select(0, torch.add(j, sa, alpha=K))
         if ends:
             if keep:
                 actions[:, t] = torch.where(alive, a, -1)

@@ -38,7 +38,8 @@ __all__ = [
     "check_rate", "SCHEDULES", "OPTIMIZERS", "FIT_OPTIMIZERS", "INIT_METHODS", "batch_mce_irl", "batch_mce_irl_lbfgs",
     "batch_mce_irl_newton",
     "mce_log_likelihood", "dual_objective", "batch_fit", "lbfgs_fit", "adam_step", "pretrain", "expert_samples",
-    "pretrain_linear", "pretrain_neural", "batch_groups", "refresh_together", "LBFGS_OPTIONS",
+    "pretrain_linear", "pretrain_neural", "batch_groups", "refresh_together", "LBFGS_OPTIONS", "LinearWarmStart",
+    "extrapolate_values",
 ]
 
 
@@ -75,14 +76,19 @@ class PolicyStats:
         policy: ``(R, S, A)`` soft-optimal policy of the current reward.
         mu: ``(R, S, d)`` feature expectations ``mu^{pi_t, s}`` from every state.
         value: ``(R, S)`` plain value of the policy under the evaluation reward (if given).
+        V: ``(R, S)`` the soft values the policy came from, on an MDP with cycles (the warm start of
+            the next solve for a nearby reward: ``policy_stats(..., init=V)``); ``None`` where the
+            solve is exact and needs none (bounded depth).
     """
 
     policy: Tensor
     mu: Tensor
     value: Tensor | None
+    V: Tensor | None = None
 
 
-def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = None) -> PolicyStats:
+def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = None, *,
+                 init: Tensor | None = None) -> PolicyStats:
     """Soft VI on ``reward (R, S)``, then ``mu`` (and the value under ``eval_reward``) in one solve.
 
     ``eval_reward`` is ``(S,)``, or ``(S, A)`` for a reward paid on state-action pairs (its
@@ -90,6 +96,12 @@ def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = N
     (the car world) with a state reward both run as one fused pass
     (:func:`torch_aitl.layers.soft_evaluate`); otherwise ``soft_value_iteration`` then ``solve_forward``.
     The results are constants either way (no autograd graph).
+
+    ``init``: ``(R, S)`` soft values to start soft VI from on an MDP with cycles, e.g. the ``V`` of
+    the previous call for a nearby reward (Newton then needs one or two steps instead of about 16).
+    The result is the same fixed point to soft VI's tolerance; a ``V`` that already solves
+    ``reward`` to tolerance is returned unchanged, so re-solving from a saved ``V`` reproduces the
+    saved statistics exactly. Ignored (``None`` or a shape other than ``V``'s) where the solve is exact.
     """
     rhs = mdp.features_masked
     state_action = eval_reward is not None and eval_reward.dim() == 2
@@ -98,14 +110,67 @@ def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = N
     if (not state_action and supports_fused(mdp) and isinstance(reward, Tensor) and reward.dtype == mdp.dtype
             and reward.device == mdp.device):
         policy, sol = soft_evaluate(mdp, reward.detach(), rhs)
+        V = None
     else:
-        policy = soft_value_iteration(mdp, reward).policy.detach()
+        cyclic = mdp.depth is None
+        if init is not None and (not cyclic or tuple(init.shape) != tuple(reward.shape)):
+            init = None
+        sv = soft_value_iteration(mdp, reward, init=init)
+        policy, V = sv.policy.detach(), (sv.V.detach() if cyclic else None)
         if state_action:
             r_pi = policy_reward(mdp, policy, eval_reward.detach(), state_action=True)  # (R, S)
             rhs = torch.cat([rhs.expand(*r_pi.shape, rhs.shape[-1]), r_pi.unsqueeze(-1)], dim=-1)
         sol = solve_forward(mdp, policy, rhs)  # (R, S, d [+1])
     d = mdp.num_features
-    return PolicyStats(policy, sol[..., :d], sol[..., d] if eval_reward is not None else None)
+    return PolicyStats(policy, sol[..., :d], sol[..., d] if eval_reward is not None else None, V)
+
+
+def extrapolate_values(stats: PolicyStats, step: Tensor) -> Tensor:
+    """``(R, S)``: ``V + mu step``, the soft values of linear rewards whose parameters moved by ``step
+    (R, d)`` since ``stats``, to first order (``dV_soft(s) / d lambda = mu^{pi, s}``): the warm start
+    of the next soft VI, what one Newton step from ``V`` would add without its linear solve."""
+    return stats.V + torch.einsum("rsd,rd->rs", stats.mu, step)
+
+
+class LinearWarmStart:
+    """:func:`policy_stats` of a sequence of nearby linear rewards ``lam @ phi^T``, each soft VI
+    warm-started from the last solve extrapolated to first order, ``V + mu (lam - lam_last)``
+    (``dV_soft / d lambda = mu``): for a caller that solves for slowly moving parameters (an
+    estimate refitted every step, gradient ascent). Nothing changes where the solve is exact
+    (bounded depth). :meth:`state_dict` / :meth:`load_state_dict` carry the last solve so that a
+    resumed sequence continues from the very same numbers (re-solving from a saved ``V`` returns it).
+    """
+
+    def __init__(self, mdp: TabularMDP) -> None:
+        self.mdp = mdp
+        self.lam: Tensor | None = None  # (R, d): the parameters of the last solve
+        self.stats: PolicyStats | None = None
+
+    def guess(self, lam: Tensor) -> Tensor | None:
+        """``(R, S)``: the warm start for ``lam (R, d)``, or ``None``."""
+        st = self.stats
+        if st is None or st.V is None or self.lam.shape != lam.shape:
+            return None
+        return extrapolate_values(st, lam - self.lam)
+
+    def __call__(self, lam: Tensor) -> PolicyStats:
+        """:func:`policy_stats` of ``lam (R, d)``, warm-started; remembered for the next call."""
+        stats = policy_stats(self.mdp, lam @ self.mdp.features_masked.T, init=self.guess(lam))
+        self.lam, self.stats = lam.clone(), stats
+        return stats
+
+    def state_dict(self) -> dict:
+        if self.stats is None or self.stats.V is None:
+            return {}
+        return {"warm_lam": self.lam.clone(), "warm_V": self.stats.V.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if "warm_V" not in state:
+            self.lam = self.stats = None
+            return
+        dt = self.mdp.dtype
+        self.lam = state["warm_lam"].to(dt)
+        self.stats = policy_stats(self.mdp, self.lam @ self.mdp.features_masked.T, init=state["warm_V"].to(dt))
 
 
 def batch_mce_irl(
@@ -142,8 +207,9 @@ def batch_mce_irl(
     w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
     lam = torch.zeros(mu_demo.shape[:-2] + (d,), dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.clone()
     target = (w[:, None] * mu_demo).sum(-2)
+    solve = LinearWarmStart(mdp)  # each step's soft VI starts from the previous one's
     for _ in range(iters):
-        stats = policy_stats(mdp, lam @ mdp.features_masked.T)
+        stats = solve(lam)
         grad = target - (w[:, None] * stats.mu[..., starts, :]).sum(-2)
         lam = project_ball(lam + lr * grad, radius)
         if tol > 0 and bool((grad.norm(dim=-1) < tol).all()):
@@ -218,9 +284,43 @@ class Learner(ABC):
         self.update(starts, mu_xi, rho_xi=rho_xi)
         self.refresh()
 
-    def refresh(self) -> None:
-        """Recompute :attr:`stats` for the current parameters."""
-        self.stats = policy_stats(self.mdp, self.reward(), self.eval_reward)
+    def refresh(self, init: Tensor | None = None) -> None:
+        """Recompute :attr:`stats` for the current parameters, soft VI warm-started from ``init``
+        (default :meth:`warm_start`)."""
+        self.set_stats(policy_stats(self.mdp, self.reward(), self.eval_reward,
+                                    init=self.warm_start() if init is None else init))
+
+    def set_stats(self, stats: PolicyStats) -> None:
+        """Take ``stats`` as those of the current parameters (remembered for :meth:`warm_start`)."""
+        self.stats = stats
+        self._stats_params = self.params.clone()
+
+    def warm_start(self) -> Tensor | None:
+        """``(R, S)``: a guess of the soft values for the current parameters, from the current
+        :attr:`stats` (the solution for the parameters they were computed at, :meth:`set_stats`), or
+        ``None`` (none yet, or an MDP of bounded depth, where soft VI needs none).
+
+        By default :attr:`stats`' own ``V``; a learner may extrapolate (:class:`SequentialMCEIRL`).
+        ``V`` travels in :meth:`state_dict` (``"V"``) and :meth:`load_state_dict` re-solves from it:
+        the saved values solve the saved parameters to tolerance, so they come back unchanged and a
+        resumed run continues from the very numbers an uninterrupted one has.
+        """
+        stats = getattr(self, "stats", None)
+        if stats is None or stats.V is None:
+            return None
+        return self._extrapolate(stats, self.params - self._stats_params)
+
+    def _extrapolate(self, stats: PolicyStats, step: Tensor) -> Tensor:
+        """The warm start after the parameters moved by ``step (R, P)`` since ``stats``: ``stats.V``."""
+        return stats.V
+
+    def _warm_state(self) -> dict:
+        V = self.warm_start()
+        return {} if V is None else {"V": V.clone()}
+
+    def _load_warm(self, state: dict) -> None:
+        V = state.get("V")
+        self.refresh(init=None if V is None else V.to(self.mdp.dtype))
 
     def output_policy(self, averaged: bool) -> Tensor:
         """``(R, S, A)``: the soft-optimal policy of the averaged reward (Algorithm 3) if ``averaged``,
@@ -259,6 +359,9 @@ class SequentialMCEIRL(Learner):
     def reward(self, lam: Tensor | None = None) -> Tensor:
         return (self.lam if lam is None else lam) @ self.mdp.features_masked.T
 
+    def _extrapolate(self, stats: PolicyStats, step: Tensor) -> Tensor:
+        return extrapolate_values(stats, step)
+
     def gradient(self, starts: Tensor, mu_xi: Tensor | None = None, *, rho_xi: Tensor | None = None) -> Tensor:
         """``(R, d)``: ``mu^{pi_t, s_{t,0}} - mu^{xi_t}`` (``rho_xi`` is not needed)."""
         if mu_xi is None:
@@ -279,13 +382,13 @@ class SequentialMCEIRL(Learner):
         return self.reward(self.averaged_params())
 
     def state_dict(self) -> dict:
-        return {"lam": self.lam.clone(), "lam_sum": self.lam_sum.clone(), "t": self.t}
+        return {"lam": self.lam.clone(), "lam_sum": self.lam_sum.clone(), "t": self.t, **self._warm_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.lam = state["lam"].to(self.mdp.dtype)
         self.lam_sum = state["lam_sum"].to(self.mdp.dtype)
         self.t = int(state["t"])
-        self.refresh()
+        self._load_warm(state)
 
 
 def adam_step(theta: Tensor, g: Tensor, m: Tensor, v: Tensor, k: int, lr: float, *,
@@ -384,7 +487,7 @@ class NeuralMCEIRL(Learner):
 
     def state_dict(self) -> dict:
         return {"theta": self.theta.clone(), "theta_sum": self.theta_sum.clone(), "reward_sum": self.reward_sum.clone(),
-                "m": self.m.clone(), "v": self.v.clone(), "t": self.t}
+                "m": self.m.clone(), "v": self.v.clone(), "t": self.t, **self._warm_state()}
 
     def load_state_dict(self, state: dict) -> None:
         dt = self.mdp.dtype
@@ -392,7 +495,7 @@ class NeuralMCEIRL(Learner):
         self.theta_sum, self.reward_sum = state["theta_sum"].to(dt), state["reward_sum"].to(dt)
         self.m, self.v = state["m"].to(dt), state["v"].to(dt)
         self.t = int(state["t"])
-        self.refresh()
+        self._load_warm(state)
 
 
 def _same_mdp(a: TabularMDP, b: TabularMDP) -> bool:
@@ -438,26 +541,36 @@ def refresh_together(learners, groups: list[list[int]] | None = None) -> list[Po
             continue
         first = learners[g[0]]
         rewards = torch.cat([learners[i].reward() for i in g])
-        stats = policy_stats(first.mdp, rewards, first.eval_reward)
+        warm = [learners[i].warm_start() for i in g]
+        init = None if any(v is None for v in warm) else torch.cat(warm)
+        stats = policy_stats(first.mdp, rewards, first.eval_reward, init=init)
         lo = 0
         for i in g:
             hi = lo + learners[i].params.shape[0]
-            learners[i].stats = PolicyStats(stats.policy[lo:hi], stats.mu[lo:hi],
-                                            None if stats.value is None else stats.value[lo:hi])
+            learners[i].set_stats(PolicyStats(stats.policy[lo:hi], stats.mu[lo:hi],
+                                              None if stats.value is None else stats.value[lo:hi],
+                                              None if stats.V is None else stats.V[lo:hi]))
             lo = hi
         out.append(stats)
     return out
 
 
-def mce_log_likelihood(mdp: TabularMDP, lam: Tensor, mu_demo: Tensor, starts: Tensor, weights: Tensor) -> Tensor:
+def mce_log_likelihood(mdp: TabularMDP, lam: Tensor, mu_demo: Tensor, starts: Tensor, weights: Tensor, *,
+                       warm: dict | None = None) -> Tensor:
     """Expected causal log-likelihood ``sum_k w_k (<lambda, mu_demo_k> - V_soft_lambda(s_k))`` (eq. 1).
 
     Exact for demonstrations' mean feature counts ``mu_demo (K, d)`` from starts ``(K,)``: along a
     trajectory ``log pi(a|s) = Q(s, a) - V(s)`` and ``Q(s, a) = R(s) + gamma V(s')`` for deterministic
     transitions, so the sum telescopes to the discounted reward minus the start state's soft
     value; in expectation for stochastic transitions.
+
+    ``warm``: a dict that an optimiser's evaluations share: soft VI starts from the values of the
+    previous evaluation (``warm["V"]``, updated here), the same fixed point to tolerance.
     """
-    V = soft_value_iteration(mdp, lam @ mdp.features_masked.T).V
+    init = None if warm is None else warm.get("V")
+    V = soft_value_iteration(mdp, lam @ mdp.features_masked.T, init=init).V
+    if warm is not None and mdp.depth is None:
+        warm["V"] = V.detach()
     return (weights * ((mu_demo * lam).sum(-1) - V[starts])).sum()
 
 
@@ -512,7 +625,9 @@ def batch_mce_irl_lbfgs(
         raise ValueError(f"mu_demo: expected (K, d) = ({K}, {d}), got {tuple(mu_demo.shape)}")
     w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
     lam0 = torch.zeros(d, dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0
-    return lbfgs_fit(lam0, lambda lam: -mce_log_likelihood(mdp, lam, mu_demo, starts, w), max_iter=max_iter, tol=tol)
+    warm: dict = {}  # the line search's evaluations are nearby: each soft VI starts from the last one's values
+    return lbfgs_fit(lam0, lambda lam: -mce_log_likelihood(mdp, lam, mu_demo, starts, w, warm=warm), max_iter=max_iter,
+                     tol=tol)
 
 
 def _mce_objective(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor) -> tuple[Tensor, Tensor]:

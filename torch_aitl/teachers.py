@@ -37,7 +37,7 @@ import torch
 from .demonstrations import Demonstrations, inverse_cdf, sample_feature_counts
 from .config import CURRICULUM_AGGREGATES, CURRICULUM_VARIANTS, AssistiveConfig, CurriculumConfig, SyntheticConfig
 from .evaluation import occupancy_from, start_occupancies
-from .learners import Learner, learning_rate, policy_stats, project_ball
+from .learners import Learner, LinearWarmStart, learning_rate, project_ball
 from .mdp import TabularMDP, Tensor
 from .targets import Target
 
@@ -50,7 +50,7 @@ __all__ = [
 TEACHERS = ("agnostic", "assistive", "synthetic", "blackbox", "curriculum")
 #: Bytes of uniforms an expert pool draws at a time (:meth:`Teacher._expert_pool`): its memory
 #: beyond the pool itself is about this, whatever the number of runs, candidates and the horizon.
-POOL_CHUNK_BYTES = 64 << 20
+POOL_CHUNK_BYTES = 128 << 20
 
 
 class RunStreams:
@@ -589,6 +589,7 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
         self.g_prev = torch.zeros(R, d, **z)
         self.keep_prev = torch.zeros(R, dtype=torch.bool, device=mdp.device)
         self.t_prev = 0  # the step of the last choice (0: none yet)
+        self._solve = LinearWarmStart(mdp)  # the estimate moves a little per step: warm-started soft VI
 
     def observe(self, policy: Tensor) -> tuple[Tensor, Tensor]:
         """Draw ``rollouts`` trajectories of ``policy (R, S, A)`` per run from ``s ~ P0``: their summed
@@ -606,10 +607,9 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
 
     def fit(self, lam: Tensor, iters: int, radius: float) -> Tensor:
         """``iters`` projected gradient steps on the causal log-likelihood of what was seen, from ``lam (R, d)``."""
-        mdp = self.ctx.mdp
         c, p = self.c / self.Z[:, None], self.h / self.Z[:, None]
         for _ in range(iters):
-            mu = policy_stats(mdp, lam @ mdp.features_masked.T).mu  # (R, S, d)
+            mu = self._solve(lam).mu  # (R, S, d)
             lam = project_ball(lam + self.fit_lr * (c - torch.einsum("rs,rsd->rd", p, mu)), radius)
         return lam
 
@@ -634,7 +634,7 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
             self.eta_hat = torch.where(self.den > 0, est, self.eta_hat)
         self.lam_hat = lam
         mdp, K = self.ctx.mdp, self.ctx.start_states
-        mu_pi = policy_stats(mdp, lam @ mdp.features_masked.T).mu[:, K]  # (R, K, d): the teacher's pi_hat
+        mu_pi = self._solve(lam).mu[:, K]  # (R, K, d): the teacher's pi_hat
         eta = self.eta_hat * learning_rate(learner.schedule, 1.0, t)
         gap = lam - self.ctx.target.params_star
         obj, best, k, m, mu_xi = self._best_candidate(mu_pi, gap, eta)
@@ -646,13 +646,15 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
                                     "lambda_hat_dist": gap.norm(dim=-1)})
 
     def state_dict(self) -> dict:
-        return {**{k: getattr(self, k).clone() for k in self._STATE}, "t_prev": self.t_prev}
+        return {**{k: getattr(self, k).clone() for k in self._STATE}, "t_prev": self.t_prev,
+                **self._solve.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         for k in self._STATE:
             v = state[k]
             setattr(self, k, v.to(device=self.lam_hat.device, dtype=getattr(self, k).dtype))
         self.t_prev = int(state["t_prev"])
+        self._solve.load_state_dict(state)
 
 
 # name -> (the teacher of a learner linear in the features, the teacher of one that needs occupancies)
