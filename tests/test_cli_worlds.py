@@ -331,3 +331,50 @@ def test_the_pages_python_runs(tmp_path, monkeypatch):
             exec(compile(code, "docs/own-mdp-cli.md", "exec"), ns)
     assert ns["world"].true_weights.tolist() == [1.0, -0.5] and ns["world"].feature_names == ("goal", "lava")
     assert (tmp_path / "out" / "reward.npz").exists() and ns["result"].iterations == 100
+
+
+def test_an_interrupted_run_on_a_world_with_cycles_resumes_to_identical_metrics(tmp_path, monkeypatch):
+    """The learner's soft VI warm start (and the limited-feedback teacher's) is in the checkpoint:
+    a run stopped by SIGTERM at step 6 and resumed writes byte for byte the metrics of a run never
+    stopped."""
+    import os
+    import signal
+
+    from hydra import compose, initialize_config_dir
+
+    from torch_aitl import runner
+
+    m = write_world(tmp_path / "M.npz")
+    for teacher in (["teacher=assistive"], ["teacher=assistive", "teacher.feedback=rollouts", "teacher.fit_lr=0.1"]):
+        over = ["env=npz", f"env.path={m}", *teacher, "runs=3", "steps=12", "logging.flush_every=4",
+                "logging.figures=false", *QUIET]
+
+        def cfg(extra=()):
+            with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+                return compose("config", overrides=[*over, *extra])
+
+        full, cut = tmp_path / f"full{len(teacher)}", tmp_path / f"cut{len(teacher)}"
+        runner.run(cfg(), str(full))
+        build = runner.build_experiment
+
+        def build_and_arm(*a, **kw):
+            exp = build(*a, **kw)
+            inner = exp._teach
+
+            def armed():
+                out = inner()
+                if exp.t == 6:
+                    os.kill(os.getpid(), signal.SIGTERM)  # handled at the end of the step
+                return out
+
+            exp._teach = armed
+            return exp
+
+        with monkeypatch.context() as mp:
+            mp.setattr(runner, "build_experiment", build_and_arm)
+            out = runner.run(cfg(), str(cut))
+        assert out["interrupted"] and out["step"] == 6
+        state = runner.load_checkpoint(str(cut / "checkpoint.pt"))
+        assert "V" in state["learner"]  # the warm start travels
+        runner.run(cfg([f"resume={cut}"]), str(cut), overrides=[f"resume={cut}"])
+        assert (cut / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()

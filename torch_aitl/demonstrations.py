@@ -114,6 +114,24 @@ def _draw(table: Tensor, rows: Tensor, u: Tensor) -> Tensor:
     return _pick(g[:, :-1], g[:, -1:], u)
 
 
+def _successors(mdp: TabularMDP) -> tuple[Tensor, Tensor]:
+    """``(S A, K)`` successor states and their probabilities: the sparse form's lists, or a dense
+    ``T``'s nonzero entries in ascending order (``K`` the most of any row; padded with probability 0
+    at the end), found once per MDP. Drawing from them is drawing from the dense rows: a zero
+    entry adds exactly nothing to a cumulative sum and is never the first entry above the target."""
+    S, A = mdp.num_states, mdp.num_actions
+    if mdp.is_sparse:
+        return mdp.next_states.reshape(S * A, -1), mdp.next_probs.reshape(S * A, -1)
+    cached = mdp.__dict__.get("_sampling_successors")
+    if cached is None:
+        T = mdp.transitions.reshape(S * A, S)
+        K = max(1, int((T > 0).sum(-1).max()))
+        order = torch.argsort((T <= 0).to(torch.int8), dim=-1, stable=True)[:, :K]  # nonzero columns first, in order
+        cached = (order, T.gather(-1, order))
+        mdp.__dict__["_sampling_successors"] = cached
+    return cached
+
+
 def _check_rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, horizon: int, generator, uniforms,
                    rows: int | None = None) -> tuple[Tensor, Tensor]:
     """The validated ``starts (N,)`` and ``uniforms (N, horizon, 2)`` (drawn from ``generator`` if not given)."""
@@ -152,12 +170,9 @@ def _rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, uniforms: Tensor, 
     offset = None
     if policy.dim() == 3:
         offset = (torch.arange(N, device=dev) if which is None else which.to(dev).long()) * S
-    if mdp.is_sparse:
-        K = mdp.next_states.shape[-1]
-        succ = mdp.next_states.reshape(-1)
-        ttab = _table(mdp.next_probs)  # (S A, K + 1)
-    else:
-        succ, ttab = None, _table(mdp.transitions)  # (S A, S + 1)
+    succ, probs = _successors(mdp)  # (S A, K)
+    K = succ.shape[-1]
+    succ, ttab = succ.reshape(-1), _table(probs)  # (S A K,), (S A, K + 1)
     terminal = mdp.terminal
     ends = bool(terminal.any())  # else every trajectory runs the whole horizon
     s = starts.clone()
@@ -180,7 +195,7 @@ def _rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, uniforms: Tensor, 
         a = _draw(ptab, s if offset is None else offset + s, uniforms[:, t, 0])
         sa = torch.add(a, s, alpha=A)
         j = _draw(ttab, sa, uniforms[:, t, 1])
-        s_next = j if succ is None else succ.index_select(0, torch.add(j, sa, alpha=K))
+        s_next = succ.index_select(0, torch.add(j, sa, alpha=K))
         if ends:
             if keep:
                 actions[:, t] = torch.where(alive, a, -1)

@@ -36,7 +36,7 @@ from .planning import soft_value_iteration
 __all__ = [
     "Learner", "SequentialMCEIRL", "NeuralMCEIRL", "PolicyStats", "policy_stats", "project_ball", "learning_rate",
     "check_rate", "SCHEDULES", "OPTIMIZERS", "FIT_OPTIMIZERS", "INIT_METHODS", "batch_mce_irl", "batch_mce_irl_lbfgs",
-    "batch_mce_irl_newton",
+    "batch_mce_irl_newton", "batch_mce_irl_damped",
     "mce_log_likelihood", "dual_objective", "batch_fit", "lbfgs_fit", "adam_step", "pretrain", "expert_samples",
     "pretrain_linear", "pretrain_neural", "batch_groups", "refresh_together", "LBFGS_OPTIONS", "LinearWarmStart",
     "extrapolate_values",
@@ -630,15 +630,19 @@ def batch_mce_irl_lbfgs(
                      tol=tol)
 
 
-def _mce_objective(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor) -> tuple[Tensor, Tensor]:
+def _mce_objective(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor, warm: dict | None = None
+                   ) -> tuple[Tensor, Tensor]:
     """``f (R,)``: the weighted causal log-likelihood ``<lambda, target> - <start_w, V_soft_lambda>`` of
-    ``lam (R, d)``, and the soft-optimal policy ``(R, S, A)``."""
+    ``lam (R, d)``, and the soft-optimal policy ``(R, S, A)``. ``warm``: as :func:`mce_log_likelihood`'s."""
+    init = None if warm is None else warm.get("V")
     with torch.no_grad():
-        sv = soft_value_iteration(mdp, lam @ mdp.features_masked.T)
+        sv = soft_value_iteration(mdp, lam @ mdp.features_masked.T, init=init)
+    if warm is not None and mdp.depth is None:
+        warm["V"] = sv.V
     return (lam * target).sum(-1) - (sv.V * start_w).sum(-1), sv.policy
 
 
-def _mce_newton_parts(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor
+def _mce_newton_parts(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor, warm: dict | None = None
                       ) -> tuple[Tensor, Tensor, Tensor]:
     """``f (R,)``, gradient ``g (R, d)`` and Hessian ``-H (R, d, d)`` of the log-likelihood at ``lam (R, d)``.
 
@@ -648,7 +652,7 @@ def _mce_newton_parts(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Ten
     occupancy ``rho`` from ``start_w``: ``H = sum_s rho(s) C(s)`` (symmetric PSD; one forward and
     one transposed solve, no autograd).
     """
-    f, policy = _mce_objective(mdp, lam, target, start_w)
+    f, policy = _mce_objective(mdp, lam, target, start_w, warm)
     mu = solve_forward(mdp, policy, mdp.features_masked)  # (R, S, d)
     rho = occupancy_from(mdp, policy, start_w)  # (R, S)
     M = mdp.expect_next(mu.transpose(-1, -2))  # (R, d, S, A)
@@ -735,6 +739,77 @@ def batch_mce_irl_newton(
         small = (alpha[:, None] * p).abs().amax(-1) <= 10 * eps * lam.abs().amax(-1).clamp_min(1.0)
         active &= ok & ~small
     return lam[0] if single else lam
+
+
+def batch_mce_irl_damped(
+    mdp: TabularMDP,
+    mu_demo: Tensor,
+    starts: Tensor,
+    *,
+    weights: Tensor | None = None,
+    lam0: Tensor | None = None,
+    max_iter: int = 200,
+    tol: float = 1e-9,
+) -> Tensor:
+    """One batch MCE-IRL fit to convergence by Newton's method with Levenberg-Marquardt damping.
+
+    For fits whose optimum lies far out along weakly curved directions (a nearly deterministic
+    expert explained by many features: Taxi's 500 one-hot weights, ``||lambda*|| ~ 270``), where
+    :func:`batch_mce_irl_newton` (which treats eigenvalues below ``1e-9`` of the largest as zero)
+    stops early (there the gradient lies along directions of nearly zero curvature) and L-BFGS
+    crawls (on Taxi it stops at ``max |g| ~ 3e-6`` after 45 s; this reaches ``1e-9`` in about 8 s).
+    Each step is ``p = (H + nu h_max I)^{-1} g`` in ``H``'s eigenbasis (``h_max`` its largest
+    eigenvalue), leaving out the flat directions along which ``g`` is rounding (those no policy
+    sees: the iterates stay in ``lam0`` plus the span the gradients reach, as L-BFGS's do), and is
+    accepted when the objective gains at least a quarter of what the quadratic model predicts;
+    ``nu`` then shrinks 3x, else grows 4x and the step is retried. Quadratic near the optimum.
+    Soft VI is warm-started from the last kept evaluation's values.
+
+    Args:
+        mu_demo: ``(K, d)`` demonstrations' (mean) feature counts per start; starts ``(K,)``;
+            weights ``(K,)`` (default uniform); lam0 ``(d,)`` (default 0).
+        max_iter: accepted-or-retried steps at most.
+        tol: stop once ``max |g| <= tol`` (the gradient ``mu_demo - mu^{pi_lambda}``, weighted).
+
+    Returns:
+        ``(d,)`` the fitted parameters.
+    """
+    starts = torch.as_tensor(starts, device=mdp.device).long()
+    K, d = starts.shape[0], mdp.num_features
+    if mu_demo.shape != (K, d):
+        raise ValueError(f"mu_demo: expected (K, d) = ({K}, {d}), got {tuple(mu_demo.shape)}")
+    w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
+    lam = (torch.zeros(d, dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.detach().clone()).unsqueeze(0)
+    target = (w[:, None] * mu_demo).sum(-2).unsqueeze(0)  # (1, d)
+    start_w = torch.zeros(mdp.num_states, dtype=mdp.dtype, device=mdp.device).index_add_(0, starts, w)
+    rel = 1e-9 if mdp.dtype == torch.float64 else 1e-4
+    eps = torch.finfo(mdp.dtype).eps
+    warm: dict = {}
+    nu = 1e-3
+    f, g, H = _mce_newton_parts(mdp, lam, target, start_w, warm)
+    for _ in range(max_iter):
+        if float(g.abs().max()) <= tol:
+            break
+        evals, evecs = torch.linalg.eigh(H[0])
+        top = float(evals.amax().clamp_min(1e-300))
+        coef = evecs.T @ g[0]  # g in H's eigenbasis
+        # Flat directions are followed where the gradient points along them (the optimum lies out
+        # there), not where its component is rounding (directions no policy ever sees).
+        move = (evals > rel * top) | (coef.abs() > 1e3 * eps * float(g.norm()))
+        p = evecs @ torch.where(move, coef / (evals.clamp_min(0) + nu * top), 0.0)
+        pred = float(g[0] @ p - 0.5 * p @ H[0] @ p)
+        kept = warm.get("V")
+        f_new, _ = _mce_objective(mdp, lam + p, target, start_w, warm)
+        gain = float(f_new - f)
+        if gain >= 0.25 * pred or (gain >= 0 and pred <= 1e3 * eps * max(1.0, abs(float(f)))):
+            lam = lam + p
+            nu = max(nu / 3, 1e-12)
+            f, g, H = _mce_newton_parts(mdp, lam, target, start_w, warm)
+        else:
+            nu *= 4
+            if kept is not None:  # start the next trial from the kept point's values, not the rejected one's
+                warm["V"] = kept
+    return lam[0]
 
 
 def dual_objective(mdp: TabularMDP, reward: Tensor, rho_target: Tensor, start: Tensor) -> Tensor:

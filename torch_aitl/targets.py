@@ -37,7 +37,7 @@ import torch
 
 from .config import EXPERTS, Config
 from .evaluation import DENSE_LIMIT, feature_expectations, policy_reward, solve_forward, start_occupancies
-from .learners import batch_fit, batch_mce_irl, batch_mce_irl_lbfgs, policy_stats
+from .learners import batch_fit, batch_mce_irl, batch_mce_irl_damped, policy_stats
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration, value_iteration
 
@@ -280,9 +280,11 @@ def linear_target_for_expert(mdp: TabularMDP, expert_policy: Tensor, true_reward
 
     ``lambda*`` is the batch MCE-IRL fit from 0 to the expert's exact feature expectations over
     ``P0``: the best linear explanation of the expert, reachable from the learner's
-    initialisation. By default L-BFGS to convergence (``max_iter``); with ``fit_lr`` projected
-    gradient ascent inside Omega for ``fit_iters`` steps, as ``expert="optimal"`` of
-    :func:`make_target` (a deterministic expert has no finite optimum).
+    initialisation. By default damped Newton to convergence (:func:`batch_mce_irl_damped`, at
+    most ``max_iter`` steps, to a gradient of ``1e-9``: the optimum L-BFGS approaches, reached,
+    on Taxi's 500 weights in seconds); with ``fit_lr`` projected gradient ascent inside Omega for
+    ``fit_iters`` steps, as ``expert="optimal"`` of :func:`make_target` (a deterministic expert
+    has no finite optimum).
 
     Raises:
         ValueError: ``lambda*`` lies outside Omega (``radius``).
@@ -290,7 +292,7 @@ def linear_target_for_expert(mdp: TabularMDP, expert_policy: Tensor, true_reward
     starts = torch.nonzero(mdp.initial > 0).squeeze(-1)
     mu_e, _ = _expert_parts(mdp, expert_policy, true_reward)
     if fit_lr is None:
-        lam_star = batch_mce_irl_lbfgs(mdp, mu_e[starts], starts, weights=mdp.initial[starts], max_iter=max_iter)
+        lam_star = batch_mce_irl_damped(mdp, mu_e[starts], starts, weights=mdp.initial[starts], max_iter=max_iter)
     else:
         lam_star = batch_mce_irl(mdp, mu_e[starts], starts, weights=mdp.initial[starts], lr=fit_lr, iters=fit_iters,
                                  radius=radius)
