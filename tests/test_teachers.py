@@ -177,7 +177,8 @@ def test_a_pool_drawn_in_chunks_is_the_pool_drawn_at_once(tmp_path, monkeypatch,
     sa, lengths = pool
     A = ctx.mdp.num_actions
     code = demos.states[:, :-1].clamp_min(0) * A + demos.actions.clamp_min(0)
-    assert torch.equal(sa, code.reshape(R, P, H)) and torch.equal(lengths, demos.lengths.reshape(R, P))
+    assert sa.dtype == torch.int32 and torch.equal(sa.long(), code.reshape(R, P, H))
+    assert torch.equal(lengths, demos.lengths.reshape(R, P))
     assert (lengths == H).all()  # no terminal state: every rollout runs the horizon
     for a, b in zip(streams.state_dict(), ref_streams.state_dict()):
         assert torch.equal(a, b)

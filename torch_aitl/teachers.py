@@ -192,7 +192,7 @@ class Teacher:
         """``per_start`` expert rollouts from every candidate start state, for every run, drawn once from
         the run's stream: their feature counts ``(R, K, M, d)``, occupancies ``(R, K, M, S)`` (``None``
         unless the context asks) and, if ``trajectories``, the trajectories as ``sa (R, K M, H)``
-        (``s_tau * A + a_tau``, 0 in padding) and ``lengths (R, K M)`` (else ``None``).
+        (``s_tau * A + a_tau`` as ``int32``, 0 in padding) and ``lengths (R, K M)`` (else ``None``).
 
         Drawn in chunks of :data:`POOL_CHUNK_BYTES` of uniforms (the next rows of every run's stream:
         the same numbers as one draw), each summed while sampling (:func:`sample_feature_counts`), so
@@ -205,7 +205,8 @@ class Teacher:
         z = dict(dtype=mdp.dtype, device=mdp.device)
         mu = torch.empty(R, P, d, **z)
         rho = None if ctx.occupancy is None else torch.empty(R, P, mdp.num_states, **z)
-        sa = torch.zeros(R, P, H, dtype=torch.long, device=mdp.device) if trajectories else None
+        code_dtype = torch.int32 if mdp.num_states * mdp.num_actions < 2**31 else torch.long  # half the bytes
+        sa = torch.zeros(R, P, H, dtype=code_dtype, device=mdp.device) if trajectories else None
         lengths = torch.zeros(R, P, dtype=torch.long, device=mdp.device) if trajectories else None
         rows = max(1, POOL_CHUNK_BYTES // (16 * R * H))  # rows of every run per chunk: 2 float64 per step
         for a in range(0, P, rows):
@@ -447,15 +448,24 @@ def trajectory_log_likelihood(log_policy: Tensor, sa: Tensor, mask: Tensor) -> T
 
     Args:
         log_policy: ``(R, S, A)`` log-probabilities (finite: clamp zeros before the log).
-        sa: ``(R, P, H)`` long, ``s_tau * A + a_tau`` (any index in padding).
+        sa: ``(R, P, H)`` integer (``int32`` or ``long``), ``s_tau * A + a_tau`` (any index in padding).
         mask: ``(R, P, H)`` bool, the trajectories' real steps.
 
     Returns:
         ``(R, P)`` log-likelihoods (the transition probabilities, the same under every policy, left out).
+
+    In chunks of trajectories of about :data:`POOL_CHUNK_BYTES` of gathered values, so the
+    temporaries stay bounded whatever ``R P H`` (a long-horizon pool is itself that size).
     """
     R, P, H = sa.shape
-    ll = log_policy.reshape(R, -1).gather(1, sa.reshape(R, -1)).reshape(R, P, H)
-    return torch.where(mask, ll, torch.zeros_like(ll)).sum(-1)
+    flat = log_policy.reshape(R, -1)
+    out = torch.empty(R, P, dtype=log_policy.dtype, device=log_policy.device)
+    rows = max(1, POOL_CHUNK_BYTES // (log_policy.element_size() * R * max(H, 1)))
+    for a in range(0, P, rows):
+        b = min(P, a + rows)
+        ll = flat.gather(1, sa[:, a:b].reshape(R, -1).long()).reshape(R, b - a, H)
+        out[:, a:b] = ll.masked_fill_(~mask[:, a:b], 0.0).sum(-1)
+    return out
 
 
 def _log(p: Tensor) -> Tensor:
