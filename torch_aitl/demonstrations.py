@@ -266,7 +266,7 @@ def sample_feature_counts(
     """
     if which is not None:
         which = torch.as_tensor(which, device=mdp.device).long().reshape(-1)
-        if policy.dim() != 3 or which.shape[0] != torch.as_tensor(starts).reshape(-1).shape[0]:
+        if policy.dim() != 3 or which.shape[0] != torch.as_tensor(starts, device=mdp.device).reshape(-1).shape[0]:
             raise ValueError(f"which: expected one policy row (N,) per start with a policy (P, S, A), "
                              f"got which {tuple(which.shape)} and policy {tuple(policy.shape)}")
         if which.numel() and (which.min() < 0 or which.max() >= policy.shape[0]):
