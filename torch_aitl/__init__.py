@@ -14,6 +14,7 @@ from .demonstrations import (
     demo_occupancies,
     discounted_feature_counts,
     load_demonstrations,
+    sample_feature_counts,
     sample_trajectories,
     save_demonstrations,
 )
@@ -67,7 +68,8 @@ __all__ = [
     "ConvergenceError", "Demonstrations", "SoftVIResult", "TabularMDP",
     "causal_log_likelihood", "demo_occupancies", "discounted_feature_counts", "expected_causal_log_likelihood",
     "feature_expectations", "finite_horizon_occupancy", "load_demonstrations", "occupancy_from", "policy_value",
-    "sample_trajectories", "save_demonstrations", "soft_value_iteration", "start_occupancies", "state_occupancies",
+    "sample_feature_counts", "sample_trajectories", "save_demonstrations", "soft_value_iteration",
+    "start_occupancies", "state_occupancies",
     "value_iteration",
     # worlds
     "World", "WorldBase", "CarWorld", "NonlinearCarWorld", "make_car_world", "make_nonlinear_car_world", "make_world",
