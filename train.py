@@ -43,7 +43,7 @@ def _figure_command() -> list[str]:
     tests/test_train.py checks that the two agree."""
     plots = os.path.join(os.path.dirname(os.path.abspath(__file__)), "torch_aitl", "plots.py")
     code = ("import sys; sys.path[:] = [p for p in sys.path if p not in ('', '.')]; import runpy; "
-            f"runpy.run_path({plots!r})['serve']()")
+            f"runpy.run_path({plots!r})['serve'](); import os; os._exit(0)")
     return [sys.executable, "-c", code]
 
 

@@ -52,11 +52,13 @@ def _fail(code: int, message: str) -> None:
     sys.exit(code)
 
 
-def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_process=None) -> list[dict]:
+def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_process=None,
+             keep_figure_process: bool = False) -> list[dict]:
     """Run the jobs as one program (one job: ``train.py``'s run); returns their summaries.
 
     ``figure_process``: the figure process ``train.py`` started before it imported torch
-    (:class:`torch_aitl.runner.FigureWorker`), for the program's figures.
+    (:class:`torch_aitl.runner.FigureWorker`), for the program's figures; ``keep_figure_process``:
+    keep it afterwards for the sweep's report (:meth:`~torch_aitl.runner.FigureWorker.take_kept`).
 
     Exits (``SystemExit``) with 3 if a run directory is held by another process, 2 for a bad
     config, resume or memory estimate, 1 for any other failure, ``128 + N`` when signal ``N``
@@ -93,7 +95,7 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_p
                 for spec in specs:
                     write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
                 summaries = run_many([s.cfg for s in specs], [s.out_dir for s in specs], started=started,
-                                     figure_process=figure_process)
+                                     figure_process=figure_process, keep_figure_process=keep_figure_process)
         except (ConfigError, ValueError) as err:
             _fail(2, f"error: {err}")
         except Exception:  # noqa: BLE001 - a sweep must stop here, not go on to the next job
@@ -253,7 +255,9 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
             for i in members:
                 ctx.callbacks.on_job_start(config=sweep_cfgs[i], task_function=task_function)
             # Exits the sweep with the status of a job that did not finish.
-            summaries = run_jobs(specs, started=started, figure_process=take_figure_process())
+            # The figure process stays, warm, for the sweep's callbacks (the paper report draws there).
+            summaries = run_jobs(specs, started=started, figure_process=take_figure_process(),
+                                 keep_figure_process=True)
             for i, ret, summary in zip(members, rets, summaries):
                 ret.return_value, ret.status = summary, JobStatus.COMPLETED
                 ret.task_name = JobRuntime.instance().get("name")

@@ -23,7 +23,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg, RendererAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import NullLocator
 
-__all__ = ["convergence_figure", "curriculum_figure", "png_bytes", "close", "draw", "draw_all", "warm_up", "serve"]
+__all__ = ["convergence_figure", "curriculum_figure", "png_bytes", "close", "draw", "draw_all", "warm_up", "frame", "serve"]
 
 Table = Mapping[str, np.ndarray]
 
@@ -259,12 +259,28 @@ def draw_all(requests: Sequence[Mapping[str, Any]], processes: int = 1) -> list[
     return sizes
 
 
+def _read_frame(stream) -> bytes | None:
+    """One message of the figure process's pipe: an 8-byte length, then that many bytes (``None``: the end)."""
+    head = stream.read(8)
+    if len(head) < 8:
+        return None
+    n = int.from_bytes(head, "little")
+    data = stream.read(n)
+    return data if len(data) == n else None
+
+
+def frame(data: bytes) -> bytes:
+    """``data`` as one message of the figure process's pipe (:func:`serve`)."""
+    return len(data).to_bytes(8, "little") + data
+
+
 def serve(stdin=None, stdout=None, *, processes: int | None = None) -> None:
-    """The figure process: fill matplotlib's caches (:func:`warm_up`) while waiting, read one
-    pickled list of :func:`draw` requests from ``stdin`` (from the process that started this one,
-    nobody else), draw them (:func:`draw_all`, on every core this process may use: the run only
-    waits meanwhile), and pickle back ``[(width, height)]`` or ``{"error": traceback}``. An empty
-    ``stdin`` (the run stopped or drew nothing) just exits."""
+    """The figure process: fill matplotlib's caches (:func:`warm_up`) while waiting, then, for each
+    message on ``stdin`` (from the process that started this one, nobody else: a pickled list of
+    :func:`draw` requests, :func:`frame`d), draw them (:func:`draw_all`, on every core this process
+    may use: the run only waits meanwhile) and send back a framed pickle of ``[(width, height)]``
+    or ``{"error": traceback}``. A run sends its figures, a sweep's report its own later, in the
+    same warm process. The end of ``stdin`` (the run ended, stopped or drew nothing) ends it."""
     stdin = sys.stdin.buffer if stdin is None else stdin
     stdout = sys.stdout.buffer if stdout is None else stdout
     if processes is None:
@@ -279,12 +295,13 @@ def serve(stdin=None, stdout=None, *, processes: int | None = None) -> None:
             warm_up()
         except Exception:  # noqa: BLE001 - only a head start: the real figures report their own errors
             pass
-    data = stdin.read()
-    if not data:
-        return
-    try:
-        reply: Any = draw_all(pickle.loads(data), processes)
-    except Exception:  # noqa: BLE001 - reported to the run, which then draws in its own process
-        reply = {"error": traceback.format_exc()}
-    stdout.write(pickle.dumps(reply))
-    stdout.flush()
+    while True:
+        data = _read_frame(stdin)
+        if not data:
+            return
+        try:
+            reply: Any = draw_all(pickle.loads(data), processes)
+        except Exception:  # noqa: BLE001 - reported to the run, which then draws in its own process
+            reply = {"error": traceback.format_exc()}
+        stdout.write(frame(pickle.dumps(reply)))
+        stdout.flush()

@@ -140,8 +140,58 @@ class MetricsLog:
         return tables_of(self.teacher, self.run_ids, self.columns, steps, tasks, values)
 
     def close(self) -> None:
+        """Close the file, and remember what it holds (:func:`read_metrics` then reads these rows
+        back from memory, as long as the file's bytes are still the ones written)."""
         if not self._file.closed:
             self._file.close()
+            _remember(self)
+
+
+#: The last few files :class:`MetricsLog` closed: ``realpath -> (bytes, sha256, teacher, run_ids,
+#: columns, steps, tasks, values)``. A sweep's report reads its jobs' files back in the process
+#: that wrote them; parsing each 1.4 MB file again was most of the report's reading.
+_WRITTEN: dict[str, tuple] = {}
+_WRITTEN_MAX = 16
+
+
+def _remember(log: MetricsLog) -> None:
+    steps, tasks, values = log.arrays()
+    key = os.path.realpath(log.path)
+    _WRITTEN.pop(key, None)
+    _WRITTEN[key] = (log.bytes, log._hash.copy().digest(), log.teacher, list(log.run_ids), list(log.columns),
+                     steps, tasks, values)
+    while len(_WRITTEN) > _WRITTEN_MAX:
+        _WRITTEN.pop(next(iter(_WRITTEN)))
+
+
+def _as_written(a: np.ndarray) -> np.ndarray:
+    """``a`` as ``metrics.csv`` holds it: every value through ``%.10g`` and back, as reading the file gives."""
+    flat = a.ravel().tolist()
+    text = ("%.10g," * len(flat)) % tuple(flat)
+    return np.fromiter(map(float, text.split(",")[:-1]), dtype=np.float64, count=len(flat)).reshape(a.shape)
+
+
+def _read_remembered(path: str, data: bytes, columns: Sequence[str] | None) -> dict[str, dict[str, np.ndarray]] | None:
+    """:func:`read_metrics` from the rows this process wrote to ``path``, if ``data`` (the file's
+    bytes) is exactly what it wrote: the same tables as parsing it, ``None`` otherwise."""
+    entry = _WRITTEN.get(os.path.realpath(path))
+    if entry is None:
+        return None
+    size, digest, teacher, run_ids, names, steps, tasks, values = entry
+    if len(data) != size or hashlib.sha256(data).digest() != digest:
+        return None
+    if len(steps) == 0 or len(set(steps.tolist())) != len(steps) or len(set(run_ids)) != len(run_ids):
+        return None  # not one row per (step, run): let the parser say what the file holds
+    if not np.all(np.diff(steps) > 0):
+        order = np.argsort(steps, kind="stable")
+        steps, tasks, values = steps[order], tasks[order], values[order]
+    keep = [j for j, c in enumerate(names) if columns is None or c in columns]
+    table = tables_of(teacher, run_ids, [names[j] for j in keep], steps, tasks, values[..., keep])[teacher]
+    for c in [names[j] for j in keep]:
+        table[c] = _as_written(table[c])
+    if columns is not None:
+        table = {c: v for c, v in table.items() if c in columns}
+    return {teacher: table}
 
 
 def tables_of(teacher: str, run_ids: Sequence[int], columns: Sequence[str], steps: np.ndarray, tasks: np.ndarray,
@@ -156,14 +206,29 @@ def tables_of(teacher: str, run_ids: Sequence[int], columns: Sequence[str], step
     return {teacher: table}
 
 
-def read_metrics(path: str) -> dict[str, dict[str, np.ndarray]]:
+def read_metrics(path: str, columns: Sequence[str] | None = None) -> dict[str, dict[str, np.ndarray]]:
     """Read a ``metrics.csv`` back: ``{teacher: {column: (T + 1, R) array}}`` (rows ordered by step, run).
+
+    ``columns``: only these columns (of ``run``, ``step``, ``task`` and the metrics; those the file
+    lacks are left out). A file this process wrote (:class:`MetricsLog`) and nobody changed since
+    (its bytes checked against the SHA-256 of what was written) is read from the rows in memory,
+    giving the same tables.
 
     Raises:
         ValueError: naming the file and line of a row that is cut short or not numeric.
     """
-    with open(path, newline="") as f:
-        text = f.read()
+    with open(path, "rb") as f:
+        data = f.read()
+    remembered = _read_remembered(path, data, columns)
+    if remembered is not None:
+        return remembered
+    tables = _read_text(path, data.decode())
+    if columns is not None:
+        tables = {t: {c: v for c, v in tab.items() if c in columns} for t, tab in tables.items()}
+    return tables
+
+
+def _read_text(path: str, text: str) -> dict[str, dict[str, np.ndarray]]:
     fast = _read_plain(text)
     if fast is not None:
         return fast

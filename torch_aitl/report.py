@@ -25,6 +25,10 @@ __all__ = ["UnfinishedJobs", "job_status", "collect_jobs", "demonstrations_neede
 FRACTIONS = (0.5, 0.25, 0.1, 0.05)
 FIG2_INIT = [0, 1, 2, 3]
 FIG3_INITS = ([0], [0, 1, 2, 3], [0, 1, 2, 3, 4, 5])
+FIG2_MU_TASKS = (4, 7)  # Figure 2 (b)'s probe tasks and (c)'s probe features
+FIG2_FEATURES = ("grass", "HOV")
+#: The columns of the jobs' metrics the report reads: Figure 2's curves and Figure 3's tasks.
+COLUMNS = ("task", "lambda_dist", *(f"mu_dist_T{k}" for k in FIG2_MU_TASKS), *(f"mu_gap_{f}" for f in FIG2_FEATURES))
 
 
 def _init_label(tasks) -> str:
@@ -53,8 +57,10 @@ def job_status(job_dir: str | Path, steps: int) -> str | None:
     return None
 
 
-def collect_jobs(sweep_dir: str, *, partial: bool = False) -> list[dict[str, Any]]:
+def collect_jobs(sweep_dir: str, *, partial: bool = False, columns=None) -> list[dict[str, Any]]:
     """Every job under ``sweep_dir``: its teacher, init_tasks, metrics table and ``unfinished`` status.
+
+    ``columns``: only these columns of each table (default: all).
 
     Raises:
         UnfinishedJobs: naming every job that did not finish, unless ``partial=True`` (then those
@@ -70,7 +76,7 @@ def collect_jobs(sweep_dir: str, *, partial: bool = False) -> list[dict[str, Any
             bad.append(f"{job_dir}: {status}")
         if not metrics.exists() or (status is not None and not partial):
             continue
-        tables = read_metrics(str(metrics))
+        tables = read_metrics(str(metrics), columns)
         name = str(cfg.teacher.name)
         if name not in tables:
             continue
@@ -117,10 +123,13 @@ def paper_report(sweep_dir: str, *, partial: bool = False) -> dict[str, Any]:
 
     Refuses (:class:`UnfinishedJobs`) a sweep with unfinished jobs; with ``partial=True`` their
     curves, table rows and ``report.json`` entries are marked UNFINISHED.
-    """
-    from .plots import close, convergence_figure, curriculum_figure, png_bytes
 
-    jobs = collect_jobs(sweep_dir, partial=partial)
+    The two figures are drawn at once in the figure process the sweep's jobs drew theirs in, if it
+    was kept (:meth:`torch_aitl.runner.FigureWorker.keep`: matplotlib imported and warm, both
+    cores), else here; after a sweep, the jobs' metrics are read from the rows in memory
+    (:func:`torch_aitl.records.read_metrics`).
+    """
+    jobs = collect_jobs(sweep_dir, partial=partial, columns=COLUMNS)
     out = Path(sweep_dir) / "paper"
     out.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"sweep_dir": str(sweep_dir), "convergence": {}, "curriculum": {}}
@@ -140,10 +149,10 @@ def paper_report(sweep_dir: str, *, partial: bool = False) -> dict[str, Any]:
                                        "initial": float(np.nanmean(ld[0])), "runs": int(ld.shape[1]), "steps": T}
         cells = [str(n) if n is not None else f"> {T}" for n in needed]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {final:.3g} |")
+    figures = []
     if fig2:
-        fig = convergence_figure(fig2)
-        (out / "figure2.png").write_bytes(png_bytes(fig, dpi=110)[0])
-        close(fig)
+        figures.append({"kind": "convergence", "tables": fig2, "mu_tasks": FIG2_MU_TASKS, "features": FIG2_FEATURES,
+                        "path": str(out / "figure2.png"), "dpi": 110})
 
     fig3 = {}
     lines += ["", "| initial skills | top tasks, steps 1-20 | top tasks, all steps |", "|---|---|---|"]
@@ -164,14 +173,34 @@ def paper_report(sweep_dir: str, *, partial: bool = False) -> dict[str, Any]:
 
         lines.append(f"| {_init_label(init)}{_mark(match[0])} | {top(early)} | {top(overall)} |")
     if fig3:
-        fig = curriculum_figure(fig3)
-        (out / "figure3.png").write_bytes(png_bytes(fig, dpi=110)[0])
-        close(fig)
+        figures.append({"kind": "curriculum", "task_tables": fig3, "num_tasks": 8, "path": str(out / "figure3.png"),
+                        "dpi": 110})
+    _draw(figures)
     if unfinished:
         lines = ["**UNFINISHED jobs: their rows are partial runs, not results:**", *[f"- {u}" for u in unfinished], "", *lines]
     (out / "table.md").write_text("\n".join(lines) + "\n")
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
+
+
+def _draw(requests: list[dict[str, Any]]) -> None:
+    """Draw the figures (:func:`torch_aitl.plots.draw` requests): in the kept figure process, else here."""
+    if not requests:
+        return
+    from .runner import FigureWorker
+
+    worker = FigureWorker.take_kept()
+    if worker is None:
+        from .plots import draw
+
+        for r in requests:
+            draw(r)
+        return
+    try:
+        worker.submit(requests)
+        worker.result()  # draws here if the process failed
+    finally:
+        worker.close()
 
 
 class PaperReport(Callback):

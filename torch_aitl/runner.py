@@ -441,7 +441,8 @@ def _prepare(cfgs, out_dirs, overrides) -> tuple:
 
 
 def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: Sequence[str] = (),
-             started: float | None = None, figure_process: subprocess.Popen | None = None) -> list[dict[str, Any]]:
+             started: float | None = None, figure_process: subprocess.Popen | None = None,
+             keep_figure_process: bool = False) -> list[dict[str, Any]]:
     """Run several experiments as ONE batched program, each with its own logs in its own directory.
 
     The experiments share what their configs share (world, target, initial fit:
@@ -450,7 +451,8 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
     alone would write there (the rows are those of the experiment run alone). A signal stops all
     of them after the current step, each with its logs and a checkpoint, so that each can be
     resumed alone (``resume=<its dir>``). Only :func:`run` (one config) resumes. ``figure_process``:
-    as for :func:`run`.
+    as for :func:`run`. ``keep_figure_process``: once the figures are drawn, keep the (warm) figure
+    process for a later :meth:`FigureWorker.take_kept` (a sweep's report) instead of ending it.
 
     Returns:
         one summary per config, as :func:`run`'s (all interrupted, or all finished).
@@ -469,11 +471,17 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
     if not figures:
         FigureWorker.let_go(figure_process)
     worker = FigureWorker(figure_process) if figures else None  # imports matplotlib meanwhile
+    done = False
     try:
-        return _run_many(cfgs, out_dirs, state, started, worker)
+        summaries = _run_many(cfgs, out_dirs, state, started, worker)
+        done = not any(s.get("interrupted") for s in summaries)
+        return summaries
     finally:
         if worker is not None:
-            worker.close()
+            if done and keep_figure_process:
+                worker.keep()
+            else:
+                worker.close()
 
 
 def _run_many(cfgs, out_dirs, state, started, worker) -> list[dict[str, Any]]:
@@ -597,7 +605,7 @@ class FigureWorker:
         plots = plots or os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py")
         # No script directory on sys.path: torch_aitl/io.py must not shadow the standard library's io.
         code = ("import sys; sys.path[:] = [p for p in sys.path if p not in ('', '.')]; import runpy; "
-                f"runpy.run_path({plots!r})['serve']()")
+                f"runpy.run_path({plots!r})['serve'](); import os; os._exit(0)")
         return [sys.executable, "-c", code]
 
     def __init__(self, started: subprocess.Popen | None = None) -> None:
@@ -630,28 +638,52 @@ class FigureWorker:
         """Hand the requests over (the process draws while this one writes the summaries)."""
         self.requests = requests
         if self.proc is not None:
+            from .plots import frame
+
             try:
-                self.proc.stdin.write(pickle.dumps(requests))
-                self.proc.stdin.close()
+                self.proc.stdin.write(frame(pickle.dumps(requests)))
+                self.proc.stdin.flush()
             except OSError:  # the process is gone
                 self.close()
 
     def result(self) -> list[tuple[int, int]]:
-        """Wait for the figures of :meth:`submit` (their PNG files written); each one's ``(width, height)``."""
+        """Wait for the figures of :meth:`submit` (their PNG files written); each one's ``(width, height)``.
+
+        The process stays for more (:meth:`submit` again, or :meth:`keep` it for a sweep's
+        report) until :meth:`close`; after a failure there it is closed and this process draws."""
         reply = None
         if self.proc is not None:
             try:
-                out = self.proc.stdout.read()
-                self.proc.wait(timeout=60)
+                head = self.proc.stdout.read(8)
+                out = self.proc.stdout.read(int.from_bytes(head, "little")) if len(head) == 8 else b""
                 reply = pickle.loads(out) if out else None
             except Exception:  # noqa: BLE001 - any failure there: draw here
                 reply = None
-            self.close()
+            if not isinstance(reply, list):
+                self.close()
         if not isinstance(reply, list) or len(reply) != len(self.requests):
             from .plots import draw  # in this process, so that a real error shows its traceback
 
             reply = [draw(r) for r in self.requests]
         return reply
+
+    _kept: "FigureWorker | None" = None
+
+    def keep(self) -> None:
+        """Keep this (warm) process for the next :meth:`take_kept` in this process, e.g. a sweep's
+        report after its jobs (one at most: an earlier one is closed). It ends with this process."""
+        old, FigureWorker._kept = FigureWorker._kept, self if self.proc is not None else None
+        if old is not None and old is not self:
+            old.close()
+
+    @staticmethod
+    def take_kept() -> "FigureWorker | None":
+        """The process :meth:`keep` kept, if it is still there (``None`` otherwise)."""
+        worker, FigureWorker._kept = FigureWorker._kept, None
+        if worker is not None and (worker.proc is None or worker.proc.poll() is not None):
+            worker.close()
+            return None
+        return worker
 
     def close(self) -> None:
         """Let the process go (also when there is nothing to draw: an interrupted run)."""
