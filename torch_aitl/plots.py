@@ -22,6 +22,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg, RendererAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import NullLocator
+from matplotlib.transforms import Bbox
 
 __all__ = ["convergence_figure", "curriculum_figure", "png_bytes", "close", "draw", "draw_all", "warm_up", "frame", "serve"]
 
@@ -42,15 +43,51 @@ def _band(ax, a: np.ndarray, label: str, **kw) -> None:
     ax.fill_between(t, mean - se, mean + se, color=line.get_color(), alpha=0.2, linewidth=0)
 
 
+#: Figures kept for the next one of the same kind and layout (:func:`convergence_figure`,
+#: :func:`curriculum_figure` with ``reuse=True``): building the axes, their ticks and titles was
+#: about half of a figure's drawing time. Only the data artists change; the pixels are those of a
+#: fresh figure (tested).
+_KEPT: dict[tuple, Figure] = {}
+
+
+def _clear_data(ax) -> None:
+    """Remove what :func:`convergence_figure` plotted on ``ax``: its lines, bands and legend, the
+    data limits (autoscaling starts afresh) and the place in the colour cycle."""
+    for artist in [*ax.lines, *ax.collections]:
+        artist.remove()
+    if ax.legend_ is not None:
+        ax.legend_.remove()
+    ax.dataLim = Bbox.null()
+    ax.ignore_existing_data_limits = True
+    ax.set_prop_cycle(None)
+
+
 def convergence_figure(tables: Mapping[str, Table], *, mu_tasks: Sequence[int] = (4, 7),
-                       features: Sequence[str] = ("grass", "HOV")):
+                       features: Sequence[str] = ("grass", "HOV"), reuse: bool = False):
     """Fig. 2: (a) ``||lambda_t - lambda*||``, (b) ``mu`` distance on the probe tasks, (c) on probe features.
 
-    Mean and standard error over runs, one colour per teacher (label).
+    Mean and standard error over runs, one colour per teacher (label). ``reuse``: draw into the
+    figure the last ``reuse`` call returned (its axes, ticks and titles kept, its data replaced),
+    which must be done with by then; the picture is the same.
     """
-    # A fixed layout (no tight or constrained layout): each of those costs extra draw passes.
-    fig = _figure(figsize=(15, 4))
-    axes = fig.subplots(1, 3, gridspec_kw=dict(left=0.055, right=0.99, bottom=0.13, top=0.92, wspace=0.18))
+    fig = _KEPT.pop(("convergence",), None) if reuse else None
+    if fig is None:
+        # A fixed layout (no tight or constrained layout): each of those costs extra draw passes.
+        fig = _figure(figsize=(15, 4))
+        axes = fig.subplots(1, 3, gridspec_kw=dict(left=0.055, right=0.99, bottom=0.13, top=0.92, wspace=0.18))
+        axes[0].set(title=r"(a) $\|\lambda_t - \lambda^*\|_2$", xlabel="t (demonstrations)")
+        axes[1].set(title=r"(b) $\|\mu^{\pi_t,s} - \mu^{\pi^*,s}\|_2$ per task", xlabel="t (demonstrations)")
+        axes[2].set(title=r"(c) $|\mu^{\pi_t,s}_f - \mu^{\pi^*,s}_f|$ per feature", xlabel="t (demonstrations)")
+        for ax in axes:
+            ax.set_yscale("log")
+            # No minor ticks: a log axis makes ~40 of them per panel, and creating tick artists was
+            # most of this figure's drawing time; the decade ticks and the grid carry the reading.
+            ax.yaxis.set_minor_locator(NullLocator())
+            ax.grid(alpha=0.3)
+    else:
+        axes = fig.axes
+        for ax in axes:
+            _clear_data(ax)
     styles = ["-", "--", ":", "-."]
     for i, (label, tab) in enumerate(tables.items()):
         _band(axes[0], tab["lambda_dist"], label)
@@ -60,41 +97,47 @@ def convergence_figure(tables: Mapping[str, Table], *, mu_tasks: Sequence[int] =
         for j, f in enumerate(features):
             if f"mu_gap_{f}" in tab:
                 _band(axes[2], tab[f"mu_gap_{f}"], f"{label} {f}", linestyle=styles[j % 4], color=f"C{i}")
-    axes[0].set(title=r"(a) $\|\lambda_t - \lambda^*\|_2$", xlabel="t (demonstrations)")
-    axes[1].set(title=r"(b) $\|\mu^{\pi_t,s} - \mu^{\pi^*,s}\|_2$ per task", xlabel="t (demonstrations)")
-    axes[2].set(title=r"(c) $|\mu^{\pi_t,s}_f - \mu^{\pi^*,s}_f|$ per feature", xlabel="t (demonstrations)")
     for ax in axes:
-        ax.set_yscale("log")
-        # No minor ticks: a log axis makes ~40 of them per panel, and creating tick artists was
-        # most of this figure's drawing time; the decade ticks and the grid carry the reading.
-        ax.yaxis.set_minor_locator(NullLocator())
-        ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # panel (c) is empty on worlds without feature probes
             ax.legend(fontsize=8)
+    if reuse:
+        fig._aitl_kept = ("convergence",)
     return fig
 
 
-def curriculum_figure(task_tables: Mapping[str, np.ndarray], num_tasks: int = 8):
+def curriculum_figure(task_tables: Mapping[str, np.ndarray], num_tasks: int = 8, *, reuse: bool = False):
     """Fig. 3: for each setting, the share of runs that picked each task at each step (a heatmap).
 
     Args:
         task_tables: ``{label: (T + 1, R) tasks}`` (row 0, the initial row with -1, is skipped).
+        reuse: as for :func:`convergence_figure` (for the same number of settings, tasks and steps).
     """
     n = len(task_tables)
-    width = 4.5 * n + 1
-    fig = _figure(figsize=(width, 3.6))
-    # Placed by hand (see convergence_figure); the colour bar takes its room from the heatmaps.
-    axes = list(fig.subplots(1, n, squeeze=False, gridspec_kw=dict(left=0.75 / width, right=1 - 0.5 / width,
-                                                                  bottom=0.14, top=0.91, wspace=0.3))[0])
-    for ax, (label, tasks) in zip(axes, task_tables.items()):
+    shares = []
+    for tasks in task_tables.values():
         tasks = np.asarray(tasks)[1:].astype(int)
-        share = np.stack([(tasks == k).mean(1) for k in range(num_tasks)])  # (K, T)
-        im = ax.imshow(share, aspect="auto", origin="lower", cmap="Blues", vmin=0, vmax=1,
-                       extent=(0.5, tasks.shape[0] + 0.5, -0.5, num_tasks - 0.5), interpolation="nearest")
-        ticks = range(0, num_tasks, max(1, num_tasks // 16))  # at most ~16 labels (Taxi has 300 tasks)
-        ax.set(title=label, xlabel="t (demonstrations)", ylabel="task picked", yticks=ticks,
-               yticklabels=[f"T{k}" for k in ticks])
-    fig.colorbar(im, ax=axes, label="share of runs", fraction=0.04 if n > 1 else 0.06, pad=0.02)
+        shares.append(np.stack([(tasks == k).mean(1) for k in range(num_tasks)]))  # (K, T)
+    key = ("curriculum", n, num_tasks, tuple(s.shape[1] for s in shares))
+    fig = _KEPT.pop(key, None) if reuse else None
+    if fig is not None:
+        for ax, label, share in zip(fig.axes, task_tables, shares):
+            ax.images[0].set_data(share)
+            ax.set_title(label)
+    else:
+        width = 4.5 * n + 1
+        fig = _figure(figsize=(width, 3.6))
+        # Placed by hand (see convergence_figure); the colour bar takes its room from the heatmaps.
+        axes = list(fig.subplots(1, n, squeeze=False, gridspec_kw=dict(left=0.75 / width, right=1 - 0.5 / width,
+                                                                      bottom=0.14, top=0.91, wspace=0.3))[0])
+        for ax, label, share in zip(axes, task_tables, shares):
+            im = ax.imshow(share, aspect="auto", origin="lower", cmap="Blues", vmin=0, vmax=1,
+                           extent=(0.5, share.shape[1] + 0.5, -0.5, num_tasks - 0.5), interpolation="nearest")
+            ticks = range(0, num_tasks, max(1, num_tasks // 16))  # at most ~16 labels (Taxi has 300 tasks)
+            ax.set(title=label, xlabel="t (demonstrations)", ylabel="task picked", yticks=ticks,
+                   yticklabels=[f"T{k}" for k in ticks])
+        fig.colorbar(im, ax=axes, label="share of runs", fraction=0.04 if n > 1 else 0.06, pad=0.02)
+    if reuse:
+        fig._aitl_kept = key
     return fig
 
 
@@ -141,8 +184,11 @@ def png_bytes(fig: Figure, *, dpi: int = 110) -> tuple[bytes, tuple[int, int]]:
 
 
 def close(fig: Figure) -> None:
-    """Release ``fig`` (figures made here are not in pyplot's registry: nothing else holds them)."""
-    fig.clear()
+    """Release ``fig`` (figures made here are not in pyplot's registry: nothing else holds them);
+    one drawn with ``reuse=True`` is kept for the next of its layout."""
+    key = getattr(fig, "_aitl_kept", None)
+    if key is not None:
+        _KEPT[key] = fig
 
 
 def draw(request: Mapping[str, Any]) -> tuple[int, int]:
@@ -152,9 +198,10 @@ def draw(request: Mapping[str, Any]) -> tuple[int, int]:
     ``"curriculum"`` (keys ``task_tables``, ``num_tasks``); ``dpi`` optional.
     """
     if request["kind"] == "convergence":
-        fig = convergence_figure(request["tables"], mu_tasks=request["mu_tasks"], features=request["features"])
+        fig = convergence_figure(request["tables"], mu_tasks=request["mu_tasks"], features=request["features"],
+                                 reuse=True)
     elif request["kind"] == "curriculum":
-        fig = curriculum_figure(request["task_tables"], num_tasks=request["num_tasks"])
+        fig = curriculum_figure(request["task_tables"], num_tasks=request["num_tasks"], reuse=True)
     else:
         raise ValueError(f"figure kind: expected 'convergence' or 'curriculum', got {request['kind']!r}")
     png, size = png_bytes(fig, dpi=int(request.get("dpi", 110)))
@@ -174,9 +221,11 @@ def warm_up(dpi: int = 110) -> None:
     fall = np.exp(-t / np.array([[20.0, 40.0, 80.0]])) + 1e-3  # (T + 1, 3): 1 .. 1e-3
     tables = {"warm-up": {"lambda_dist": 10 * fall, "mu_dist_T0": fall, "mu_dist_T1": 1e-3 * fall,
                           "mu_gap_a": 1e-2 * fall, "mu_gap_b": 1e-5 * fall}}
-    fig = convergence_figure(tables, mu_tasks=(0, 1), features=("a", "b"))
+    fig = convergence_figure(tables, mu_tasks=(0, 1), features=("a", "b"), reuse=True)
+    dpi0 = fig.dpi
     fig.set_dpi(dpi)  # what png_bytes' savefig sets: the same renderer
     fig.canvas.draw()
+    fig.set_dpi(dpi0)  # and, as savefig, restores
     close(fig)
 
 
