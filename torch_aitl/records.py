@@ -13,6 +13,8 @@ import csv
 import hashlib
 import io
 import os
+import struct
+import time
 from itertools import chain
 from typing import Mapping, Sequence
 
@@ -164,6 +166,28 @@ def _remember(log: MetricsLog) -> None:
         _WRITTEN.pop(next(iter(_WRITTEN)))
 
 
+class _WrittenTable(Mapping):
+    """A :func:`read_metrics` table from rows in memory: each metric column is rounded as
+    ``metrics.csv`` writes it (:func:`_as_written`, about 1 µs a value) when first looked up."""
+
+    def __init__(self, raw: dict[str, np.ndarray], exact: Sequence[str]) -> None:
+        self._raw, self._done = raw, {c: v for c, v in raw.items() if c in exact}  # integers: as written
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self._done:
+            self._done[key] = _as_written(self._raw[key])
+        return self._done[key]
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._raw
+
+    def __iter__(self):
+        return iter(self._raw)
+
+    def __len__(self) -> int:
+        return len(self._raw)
+
+
 def _as_written(a: np.ndarray) -> np.ndarray:
     """``a`` as ``metrics.csv`` holds it: every value through ``%.10g`` and back, as reading the file gives."""
     flat = a.ravel().tolist()
@@ -187,11 +211,9 @@ def _read_remembered(path: str, data: bytes, columns: Sequence[str] | None) -> d
         steps, tasks, values = steps[order], tasks[order], values[order]
     keep = [j for j, c in enumerate(names) if columns is None or c in columns]
     table = tables_of(teacher, run_ids, [names[j] for j in keep], steps, tasks, values[..., keep])[teacher]
-    for c in [names[j] for j in keep]:
-        table[c] = _as_written(table[c])
     if columns is not None:
         table = {c: v for c, v in table.items() if c in columns}
-    return {teacher: table}
+    return {teacher: _WrittenTable(table, exact=ID_COLUMNS)}
 
 
 def tables_of(teacher: str, run_ids: Sequence[int], columns: Sequence[str], steps: np.ndarray, tasks: np.ndarray,
@@ -212,7 +234,8 @@ def read_metrics(path: str, columns: Sequence[str] | None = None) -> dict[str, d
     ``columns``: only these columns (of ``run``, ``step``, ``task`` and the metrics; those the file
     lacks are left out). A file this process wrote (:class:`MetricsLog`) and nobody changed since
     (its bytes checked against the SHA-256 of what was written) is read from the rows in memory,
-    giving the same tables.
+    giving the same values (each table then a read-only mapping that rounds a column as the file
+    holds it when first looked up).
 
     Raises:
         ValueError: naming the file and line of a row that is cut short or not numeric.
@@ -310,6 +333,7 @@ class TensorBoardLog:
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(log_dir=log_dir, purge_step=purge_step)
+        self._framed = _pass_framed(self.writer._get_file_writer())
 
     def write_block(self, columns: Sequence[str], steps: np.ndarray, tasks: np.ndarray, values: np.ndarray) -> None:
         """Log a block of rows: ``steps (n,)``, ``tasks (n, R)``, ``values (n, R, C)`` (NaN: not logged).
@@ -327,13 +351,24 @@ class TensorBoardLog:
         later = steps > 0
         histograms = iter(task_histograms(tasks[later], self.writer.default_bins))
         picked = iter(_most_picked(tasks[later]).tolist())
+        summaries = []
         for i, step in enumerate(steps.tolist()):
             vals = [Summary.Value(tag=tag, simple_value=float(m)) for tag, m, ok in zip(tags, means[i], present[i]) if ok]
             vals += [Summary.Value(tag=tag, simple_value=float(maxes[i, j])) for j, tag in extra if present[i, j]]
             if step > 0:
                 vals.append(Summary.Value(tag="curriculum/task", histo=next(histograms)))
                 vals.append(Summary.Value(tag="curriculum/most_picked_task", simple_value=float(next(picked))))
-            writer.add_summary(Summary(value=vals), step)
+            summaries.append((Summary(value=vals), step))
+        if self._framed is None:
+            for summary, step in summaries:
+                writer.add_summary(summary, step)
+            return
+        from tensorboard.compat.proto.event_pb2 import Event
+
+        # What add_summary writes (an Event with the time and step), as one pre-framed write.
+        events = [Event(summary=summary, wall_time=time.time(), step=int(step)).SerializeToString()
+                  for summary, step in summaries]
+        self._framed.write(_Framed(frame_records(events)))
 
     def add_config(self, text: str, hparams: Mapping[str, float | int | str | bool], final: Mapping[str, float]) -> None:
         self.writer.add_text("config", "```\n" + text + "\n```", 0)
@@ -351,6 +386,109 @@ class TensorBoardLog:
 
     def close(self) -> None:
         self.writer.close()
+
+
+class _Framed(bytes):
+    """TFRecord records already framed (length, CRCs): :func:`_pass_framed`'s writer writes them as they are."""
+
+
+class _PassFramedWriter:
+    """TensorBoard's record writer, which also takes :class:`_Framed` bytes and writes them
+    unchanged, in its own thread and order like every other record."""
+
+    def __init__(self, inner) -> None:
+        self._inner = inner
+
+    def write(self, data: bytes) -> None:
+        if type(data) is _Framed:
+            self._inner._writer.write(bytes(data))
+        else:
+            self._inner.write(data)
+
+    def flush(self) -> None:
+        self._inner.flush()
+
+    def close(self) -> None:
+        self._inner.close()
+
+    @property
+    def closed(self):
+        return self._inner.closed
+
+
+def _pass_framed(file_writer):
+    """Let ``file_writer`` (``torch.utils.tensorboard``'s, over TensorBoard's event file writer)
+    take a block of pre-framed records as one write; returns its queue (``write(_Framed)``), or
+    ``None`` where the writer is not built as expected (then every event is added one by one).
+
+    TensorBoard frames every record with two CRC-32C checksums computed in pure Python, in its
+    writer thread: for a block of 300 steps (~250 kB) that was 0.2 s, a third of a sweep's
+    loop. :func:`frame_records` computes them for a whole block in a few array operations."""
+    aw = getattr(getattr(file_writer, "event_writer", None), "_async_writer", None)
+    worker = getattr(aw, "_worker", None)
+    inner = getattr(aw, "_writer", None)
+    if inner is None or worker is None or getattr(worker, "_record_writer", None) is not inner \
+            or not hasattr(inner, "_writer") or not hasattr(aw, "write"):
+        return None
+    wrapped = _PassFramedWriter(inner)
+    aw._writer = worker._record_writer = wrapped
+    return aw
+
+
+_CRC_POLY = 0x82F63B78  # CRC-32C (Castagnoli), reflected
+_CRC: dict[str, np.ndarray] = {}
+
+
+def _crc_tables(length: int) -> tuple[np.ndarray, np.ndarray]:
+    """``P (L, 256)``: the CRC register's contribution of byte ``b`` followed by ``k`` bytes
+    (``P[k, b]``), and ``Z (L + 1,)``: that of the initial register after ``n`` bytes, for
+    ``L >= length``. The register update ``c -> T[(c ^ b) & 255] ^ (c >> 8)`` is linear over
+    GF(2), so a message's CRC is the XOR of its bytes' contributions."""
+    have = _CRC.get("P")
+    if have is not None and len(have) >= length:
+        return have, _CRC["Z"]
+    L = 1 << max(10, int(length - 1).bit_length())
+    t = np.arange(256, dtype=np.uint32)
+    for _ in range(8):
+        t = np.where(t & 1, (t >> 1) ^ np.uint32(_CRC_POLY), t >> 1).astype(np.uint32)
+    P = np.empty((L, 256), dtype=np.uint32)
+    Z = np.empty(L + 1, dtype=np.uint32)
+    P[0], Z[0] = t, 0xFFFFFFFF
+    for k in range(1, L + 1):  # one zero byte more: c -> T[c & 255] ^ (c >> 8)
+        if k < L:
+            P[k] = t[P[k - 1] & 0xFF] ^ (P[k - 1] >> 8)
+        Z[k] = t[Z[k - 1] & 0xFF] ^ (Z[k - 1] >> 8)
+    _CRC["P"], _CRC["Z"] = P, Z
+    return P, Z
+
+
+def masked_crc32c_many(chunks: Sequence[bytes]) -> np.ndarray:
+    """TensorFlow's masked CRC-32C of every chunk (``(n,)`` uint32), as
+    ``tensorboard.compat.tensorflow_stub.pywrap_tensorflow.masked_crc32c`` computes it one by one."""
+    n = np.array([len(c) for c in chunks], dtype=np.int64)
+    if len(n) == 0:
+        return np.zeros(0, dtype=np.uint32)
+    if n.min() == 0 or n.max() > 1 << 16:  # not TensorBoard's events: the reference function
+        from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
+
+        return np.array([masked_crc32c(c) for c in chunks], dtype=np.uint32)
+    P, Z = _crc_tables(int(n.max()))
+    data = np.frombuffer(b"".join(chunks), dtype=np.uint8)
+    starts = np.concatenate([[0], np.cumsum(n)[:-1]])
+    ends = np.repeat(starts + n, n)  # each byte's message end
+    from_end = ends - 1 - np.arange(len(data))  # bytes after it in its message
+    crc = np.bitwise_xor.reduceat(P[from_end, data], starts) ^ Z[n] ^ np.uint32(0xFFFFFFFF)
+    return (((crc >> 15) | (crc << 17)) + np.uint32(0xA282EAD8)).astype(np.uint32)
+
+
+def frame_records(records: Sequence[bytes]) -> bytes:
+    """The TFRecord bytes of ``records``: per record its length (uint64), the length's masked
+    CRC-32C, the data and the data's masked CRC-32C (little-endian), as TensorBoard writes them."""
+    heads = [struct.pack("<Q", len(r)) for r in records]
+    crcs = masked_crc32c_many([*heads, *records]).tolist()
+    m = len(records)
+    return b"".join(h + struct.pack("<I", crcs[i]) + r + struct.pack("<I", crcs[m + i])
+                    for i, (h, r) in enumerate(zip(heads, records)))
 
 
 def _most_picked(tasks: np.ndarray) -> np.ndarray:

@@ -135,7 +135,7 @@ def paper_report(sweep_dir: str, *, partial: bool = False) -> dict[str, Any]:
     report: dict[str, Any] = {"sweep_dir": str(sweep_dir), "convergence": {}, "curriculum": {}}
 
     fig2_jobs = {j["teacher"] + _mark(j): j for j in jobs if j["init_tasks"] == FIG2_INIT and j["teacher"] in ("assistive", "agnostic")}
-    fig2 = {name: j["table"] for name, j in fig2_jobs.items()}
+    fig2 = {name: {c: j["table"][c] for c in COLUMNS if c in j["table"]} for name, j in fig2_jobs.items()}
     unfinished = [f"{j['dir']}: {j['unfinished']}" for j in jobs if j["unfinished"]]
     report["unfinished"] = unfinished
     lines = ["| teacher | " + " | ".join(f"t for {int(f * 100)}% of initial" for f in FRACTIONS) + " | final / initial |",
@@ -160,7 +160,7 @@ def paper_report(sweep_dir: str, *, partial: bool = False) -> dict[str, Any]:
         match = [j for j in jobs if j["teacher"] == "assistive" and j["init_tasks"] == init]
         if not match:
             continue
-        tasks = match[0]["table"]["task"]
+        tasks = np.asarray(match[0]["table"]["task"])
         label = f"initial skills {_init_label(init)}{_mark(match[0])}"
         fig3[label] = tasks
         early, overall = curriculum_shares(tasks, slice(0, 20)), curriculum_shares(tasks, slice(None))
