@@ -430,3 +430,75 @@ def test_read_metrics_reads_plain_files_as_the_csv_reader_does(tmp_path, partial
         path.write_bytes(bad.encode())
         with pytest.raises(ValueError, match=message):
             records.read_metrics(str(path))
+
+
+def test_read_metrics_of_a_file_this_process_wrote_equals_parsing_it(tmp_path):
+    # A sweep's report reads its jobs' metrics.csv from the rows in memory: the same tables as parsing
+    # the file, value for value (each rounded as the file holds it); a file changed since is parsed.
+    import numpy as np
+    import torch
+
+    from torch_aitl import records
+
+    path = str(tmp_path / "metrics.csv")
+    R = 5
+    log = records.MetricsLog(path, "assistive", [3, 1, 4, 0, 2], ["a", "b", "c"])
+    gen = torch.Generator().manual_seed(0)
+    for t in range(40):
+        row = {"task": torch.randint(-1, 8, (R,), generator=gen),
+               "a": torch.randn(R, generator=gen, dtype=torch.float64).exp() * 1e-7,
+               "b": torch.randn(R, generator=gen, dtype=torch.float64) * 1e9}
+        if t % 3:
+            row["c"] = torch.rand(R, generator=gen, dtype=torch.float64)  # NaN on the other steps
+        log.add(t, row)
+        if t % 7 == 0:
+            log.write_pending()
+    log.write_pending()
+    log.close()
+    mem = records.read_metrics(path)
+    some = records.read_metrics(path, ["task", "b", "nope"])
+    records._WRITTEN.clear()
+    disk = records.read_metrics(path)
+    assert isinstance(mem["assistive"], records._WrittenTable) and not isinstance(disk["assistive"], records._WrittenTable)
+    assert list(mem) == list(disk) == ["assistive"] and list(mem["assistive"]) == list(disk["assistive"])
+    assert list(some["assistive"]) == ["task", "b"]
+    for c, want in disk["assistive"].items():
+        got = np.asarray(mem["assistive"][c])
+        assert got.dtype == want.dtype and np.array_equal(got, want, equal_nan=True), c
+        assert not np.array_equal(got, log.tables()["assistive"][c], equal_nan=True) or c in ("run", "step", "task", "c")
+    assert np.array_equal(some["assistive"]["b"], disk["assistive"]["b"])
+
+    log = records.MetricsLog(path, "agnostic", [0, 1], ["a"])  # rewritten, then changed behind its back
+    log.add(0, {"task": torch.tensor([1, 2]), "a": torch.tensor([0.5, 0.25], dtype=torch.float64)})
+    log.write_pending()
+    log.close()
+    with open(path, "r+b") as f:
+        data = f.read()
+        f.seek(0)
+        f.write(data.replace(b"0.25", b"0.75"))
+    assert records.read_metrics(path)["agnostic"]["a"].tolist() == [[0.5, 0.75]]
+
+
+def test_a_tensorboard_block_is_framed_with_tensorboards_checksums(tmp_path):
+    import numpy as np
+    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    from torch_aitl import records
+
+    gen = np.random.default_rng(0)
+    chunks = [bytes(gen.integers(0, 256, int(n), dtype=np.uint8)) for n in gen.integers(1, 3000, 50)]
+    chunks += [b"\x00" * 8, b"\xff" * 5000, b"a"]
+    assert records.masked_crc32c_many(chunks).tolist() == [masked_crc32c(c) for c in chunks]
+
+    class Sink:
+        def __init__(self):
+            self.data = b""
+
+        def write(self, b):
+            self.data += b
+
+    sink = Sink()
+    for c in chunks:
+        RecordWriter(sink).write(c)
+    assert records.frame_records(chunks) == sink.data

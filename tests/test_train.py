@@ -193,7 +193,55 @@ def test_the_figure_process_draws_the_bytes_drawn_in_process(tmp_path):
     assert worker.result() == sizes_here
     for a, b in zip(here, there):
         assert Path(a["path"]).read_bytes() == Path(b["path"]).read_bytes()
+    # The process stays for another round (a sweep's report), in which it reuses its figures.
+    (tmp_path / "again").mkdir()
+    again = _figure_requests(tmp_path / "again")
+    worker.submit(again)
+    assert worker.result() == sizes_here and worker.proc is not None
+    for a, b in zip(here, again):
+        assert Path(a["path"]).read_bytes() == Path(b["path"]).read_bytes()
+    worker.close()
     assert worker.proc is None
+
+
+def test_a_reused_figure_draws_the_bytes_of_a_fresh_one(tmp_path):
+    # plots.draw reuses the last figure of the same layout (axes, ticks, titles kept, data replaced):
+    # figures of other data, other series, an empty panel and other sizes, in a row, each equal to
+    # the same figure drawn first in a fresh process.
+    import numpy as np
+
+    from torch_aitl import plots
+
+    gen = np.random.default_rng(1)
+
+    def table(T, scale, cols):
+        return {c: scale * np.exp(-np.arange(T + 1)[:, None] / (5 + 10 * gen.random((1, 4)))) + 1e-4 for c in cols}
+
+    full = ("lambda_dist", "mu_dist_T4", "mu_dist_T7", "mu_gap_grass", "mu_gap_HOV")
+    requests = [
+        {"kind": "convergence", "tables": {"assistive": table(30, 3.0, full)}, "mu_tasks": (4, 7), "features": ("grass", "HOV")},
+        {"kind": "convergence", "tables": {"agnostic": table(30, 100.0, full), "assistive": table(30, 1e-3, full)},
+         "mu_tasks": (4, 7), "features": ("grass", "HOV")},
+        {"kind": "convergence", "tables": {"x": table(12, 0.5, ("lambda_dist", "mu_dist_T4"))}, "mu_tasks": (4,),
+         "features": ()},  # panel (c) empty, no legend there
+        {"kind": "convergence", "tables": {"y": {**table(12, 0.5, full), "mu_gap_HOV": np.full((13, 4), np.nan),
+                                                 "mu_gap_grass": np.full((13, 4), np.nan)}},
+         "mu_tasks": (4, 7), "features": ("grass", "HOV")},  # panel (c) all NaN
+        {"kind": "convergence", "tables": {"assistive": table(30, 2.0, full)}, "mu_tasks": (4, 7), "features": ("grass", "HOV")},
+        {"kind": "curriculum", "task_tables": {"a": gen.integers(0, 8, (31, 4))}, "num_tasks": 8},
+        {"kind": "curriculum", "task_tables": {"b": gen.integers(0, 3, (31, 4))}, "num_tasks": 8},
+        {"kind": "curriculum", "task_tables": {"c": gen.integers(0, 8, (31, 4)), "d": gen.integers(0, 8, (31, 4))},
+         "num_tasks": 8},
+        {"kind": "curriculum", "task_tables": {"e": gen.integers(0, 8, (11, 4))}, "num_tasks": 8},
+    ]
+    for k, r in enumerate(requests):
+        r["path"] = str(tmp_path / f"reused{k}.png")
+    plots.warm_up()
+    reused = [plots.draw(r) for r in requests]
+    for k, r in enumerate(requests):
+        plots._KEPT.clear()  # nothing to reuse: a fresh figure
+        assert plots.draw({**r, "path": str(tmp_path / f"fresh{k}.png")}) == reused[k]
+        assert (tmp_path / f"fresh{k}.png").read_bytes() == (tmp_path / f"reused{k}.png").read_bytes(), k
 
 
 def test_figures_drawn_after_the_warm_up_and_on_two_processes_are_the_bytes_drawn_in_process(tmp_path):

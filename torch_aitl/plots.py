@@ -70,6 +70,9 @@ def convergence_figure(tables: Mapping[str, Table], *, mu_tasks: Sequence[int] =
     figure the last ``reuse`` call returned (its axes, ticks and titles kept, its data replaced),
     which must be done with by then; the picture is the same.
     """
+    # Reused only when every panel gets data (an empty log axis keeps the limits it had).
+    reuse = reuse and all(any(c in tab and np.isfinite(tab[c]).any() for tab in tables.values() for c in cols)
+                          for cols in (["lambda_dist"], [f"mu_dist_T{k}" for k in mu_tasks], [f"mu_gap_{f}" for f in features]))
     fig = _KEPT.pop(("convergence",), None) if reuse else None
     if fig is None:
         # A fixed layout (no tight or constrained layout): each of those costs extra draw passes.
