@@ -162,3 +162,15 @@ def test_the_default_run_imports_neither_dynamo_nor_matplotlib_without_figures(t
     dynamo, mpl = _modules_after_run(tmp_path, f"hydra.run.dir={tmp_path / 'a'}", "steps=3", "runs=2",
                                      "logging.progress=false", "logging.figures=false")
     assert not dynamo and not mpl
+
+
+def test_a_paper_sweep_with_figures_draws_them_all_outside_its_process(tmp_path):
+    # The jobs' figures and the report's are drawn in the figure process (kept warm for the report):
+    # the sweep's own process never imports matplotlib, and every figure is there.
+    sweep = tmp_path / "paper"
+    dynamo, mpl = _modules_after_run(tmp_path, "-m", "experiment=paper", f"hydra.sweep.dir={sweep}", "steps=3",
+                                     "logging.tensorboard=false", *FAST)
+    assert not dynamo and not mpl
+    for job in range(6):
+        assert all((sweep / str(job) / name).stat().st_size > 0 for name in ("convergence.png", "curriculum.png"))
+    assert all((sweep / "paper" / name).stat().st_size > 0 for name in ("figure2.png", "figure3.png", "table.md"))

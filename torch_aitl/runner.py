@@ -575,8 +575,12 @@ def _figure_requests(out_dir: str, exp: Experiment, log: MetricsLog) -> list[dic
     tables = log.tables()
     p = exp.probes
     init = "".join(f"T{k}" for k in exp.init_tasks) or "none"
+    # Only the columns the figures draw travel to the figure process (a fifth of the table: the
+    # whole tables of a paper sweep were 10 MB through a pipe, half a second on a busy machine).
+    drawn = ["lambda_dist", *(f"mu_dist_T{k}" for k in p.mu_tasks), *(f"mu_gap_{f}" for f in p.feature_gaps)]
+    curves = {k: {c: v[c] for c in drawn if c in v} for k, v in tables.items()}
     return [
-        {"kind": "convergence", "tables": tables, "mu_tasks": tuple(p.mu_tasks), "features": tuple(p.feature_gaps),
+        {"kind": "convergence", "tables": curves, "mu_tasks": tuple(p.mu_tasks), "features": tuple(p.feature_gaps),
          "path": os.path.join(out_dir, "convergence.png"), "dpi": 110},
         {"kind": "curriculum", "task_tables": {f"{k}, initial skills {init}": v["task"] for k, v in tables.items()},
          "num_tasks": exp.world.num_tasks, "path": os.path.join(out_dir, "curriculum.png"), "dpi": 110},
@@ -638,10 +642,9 @@ class FigureWorker:
         """Hand the requests over (the process draws while this one writes the summaries)."""
         self.requests = requests
         if self.proc is not None:
-            from .plots import frame
-
+            data = pickle.dumps(requests)  # framed as plots.frame frames it (that module imports matplotlib)
             try:
-                self.proc.stdin.write(frame(pickle.dumps(requests)))
+                self.proc.stdin.write(len(data).to_bytes(8, "little") + data)
                 self.proc.stdin.flush()
             except OSError:  # the process is gone
                 self.close()
