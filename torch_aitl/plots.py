@@ -218,18 +218,22 @@ def warm_up(dpi: int = 110) -> None:
     """Draw a convergence figure of made-up data, to nowhere, so that the real one finds
     matplotlib's fonts loaded, its mathtext parser built and its caches of text metrics and parsed
     titles and tick labels filled (:class:`_Canvas`): about a third of a first convergence
-    figure's drawing time. The figure process does this while the run teaches. (A curriculum
-    figure gains next to nothing from it.)"""
+    figure's drawing time, and both figures' axes, which the real ones reuse (``reuse=True``).
+    The figure process does this while the run teaches."""
     t = np.arange(301.0)[:, None]
     fall = np.exp(-t / np.array([[20.0, 40.0, 80.0]])) + 1e-3  # (T + 1, 3): 1 .. 1e-3
     tables = {"warm-up": {"lambda_dist": 10 * fall, "mu_dist_T0": fall, "mu_dist_T1": 1e-3 * fall,
                           "mu_gap_a": 1e-2 * fall, "mu_gap_b": 1e-5 * fall}}
     fig = convergence_figure(tables, mu_tasks=(0, 1), features=("a", "b"), reuse=True)
-    dpi0 = fig.dpi
-    fig.set_dpi(dpi)  # what png_bytes' savefig sets: the same renderer
-    fig.canvas.draw()
-    fig.set_dpi(dpi0)  # and, as savefig, restores
-    close(fig)
+    # And a one-panel curriculum figure of the default run's size (300 steps, 8 tasks), which the
+    # run's own then reuses (its axes, ticks and colour bar built).
+    tasks = (np.arange(301)[:, None] + np.arange(3)[None, :]) % 8
+    for fig in (fig, curriculum_figure({"warm-up": tasks}, num_tasks=8, reuse=True)):
+        dpi0 = fig.dpi
+        fig.set_dpi(dpi)  # what png_bytes' savefig sets: the same renderer
+        fig.canvas.draw()
+        fig.set_dpi(dpi0)  # and, as savefig, restores
+        close(fig)
 
 
 def _cost(request: Mapping[str, Any]) -> int:
