@@ -375,7 +375,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", default=None, help="grid sides for benchmark 1 (default 30,100,300,1000)")
     parser.add_argument("--gammas", default=None, help="discounts for benchmark 1 (default 0.99,0.999; --quick 0.99)")
     parser.add_argument("--repeats", type=int, default=None, help="repeats per measurement (default 3; --quick 1)")
-    parser.add_argument("--budget", type=float, default=120.0, help="seconds a baseline may be predicted to take")
+    parser.add_argument("--budget", type=float, default=None,
+                        help="seconds a baseline may be predicted to take (default 120; --quick 60)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     parser.add_argument("--max-gmres", type=int, default=10**5,
                         help="largest S with a GMRES row where GMRES is not the auto choice (it is slow on CPU)")
@@ -400,7 +401,8 @@ def main(argv: list[str] | None = None) -> int:
     info = machine()
     tables = []
     if "solve" in only:
-        tables.append(bench_solve(sizes, gammas, repeats, 5.0 if args.quick else args.budget, bandwidth, args.max_gmres,
+        budget = args.budget if args.budget is not None else (60.0 if args.quick else 120.0)
+        tables.append(bench_solve(sizes, gammas, repeats, budget, bandwidth, args.max_gmres,
                                   args.max_pi))
     if "batched" in only:
         tables.append(bench_batched([6] if args.quick else [30, 100], [1, 4] if args.quick else [1, 4, 16, 64], repeats))
