@@ -232,3 +232,84 @@ def test_factor_solves_column_by_column_as_one_block():
         block = lu.lu.solve(B[lu.q] if lu.q is not None else B, trans=trans)
         cols = lu._solve(np.asfortranarray(B[lu.q] if lu.q is not None else B), trans)
         np.testing.assert_allclose(cols, block, rtol=1e-13, atol=1e-13)
+
+
+def test_batched_assembly_equals_the_per_policy_one():
+    import numpy as np
+    import scipy.sparse as sp
+
+    mdp = make_gridworld(6, gamma=0.95, goals=[(0, 0)], walls=[(2, 2), (2, 3)], seed=1).mdp
+    S = mdp.num_states
+    pi = torch.softmax(torch.randn(3, S, 5, generator=torch.Generator().manual_seed(31)), -1)
+    vals = linsolve.policy_matrix_values(mdp, pi).numpy()
+    asm = linsolve._assembly(mdp, linsolve.pattern(mdp))
+    data = asm.data(vals, mdp.gamma)
+    assert data.shape == (3, asm.nnz)
+    for b in range(3):
+        np.testing.assert_array_equal(data[b], asm.data(vals[b], mdp.gamma))
+    block = asm.block_csr(data)
+    want = sp.block_diag([asm.csr(data[b]) for b in range(3)]).toarray()
+    np.testing.assert_array_equal(block.toarray(), want)
+
+
+def _kept_factors(mdp, pi):
+    """One fresh factorisation per policy of ``pi (B, S, A)``, as :func:`linsolve.splu` keeps them."""
+    mdp.__dict__.pop("_lu_cache", None)
+    linsolve.splu(mdp, linsolve.policy_matrix_values(mdp, pi), torch.ones(pi.shape[0], mdp.num_states, 1))
+    cache = mdp.__dict__["_lu_cache"]
+    return [cache[b] for b in range(pi.shape[0])]
+
+
+@pytest.mark.parametrize("C", [1, 3])
+@pytest.mark.parametrize("transposed", [False, True])
+def test_batched_kept_factorisation_solves_equal_the_per_system_ones(C, transposed):
+    import numpy as np
+
+    mdp = make_gridworld(7, gamma=0.99, seed=3).mdp
+    S = mdp.num_states
+    g = torch.Generator().manual_seed(32)
+    logits = torch.randn(4, S, 5, generator=g)
+    factors = _kept_factors(mdp, torch.softmax(logits, -1))
+    # Nearby policies (refinement converges), a farther one and a far one (gives up: refactorise).
+    steps = torch.tensor([1e-4, 1e-2, 0.3, 30.0])[:, None, None]
+    pi = torch.softmax(logits + steps * torch.randn(logits.shape, generator=g), -1)
+    asm = linsolve._assembly(mdp, linsolve.pattern(mdp))
+    data = asm.data(linsolve.policy_matrix_values(mdp, pi).numpy(), mdp.gamma)
+    b = np.random.default_rng(1).standard_normal((4, S, C))
+    bnorm = np.linalg.norm(b, axis=1)
+    trans = "T" if transposed else "N"
+    solves = [(lambda v, lu=lu: lu.solve(v, trans=trans)) for lu in factors]
+    op = asm.block_csr(data)
+    tol, max_steps = 1e-12, max(1, linsolve.REUSE_SOLVES // C)
+    x, res = linsolve._batched_preconditioned_gmres(op.T if transposed else op, solves, b, bnorm, tol, max_steps)
+    met = res <= tol
+    assert met[0] and not met[3]  # a nearby one is solved, the far one is left to a factorisation
+    for i in range(4):
+        A = asm.csr(data[i])
+        A = A.T if transposed else A
+        xi, ri = linsolve._preconditioned_gmres(A, solves[i], np.asfortranarray(b[i]), bnorm[i], tol, max_steps)
+        if C == 1:  # the same decisions (with several columns a one-column probe may give up sooner)
+            assert (ri <= tol) == met[i]
+        if met[i]:
+            ref = np.linalg.solve(A.toarray(), b[i])
+            np.testing.assert_allclose(x[i], ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+            np.testing.assert_allclose(x[i], xi, rtol=0, atol=1e-10 * np.abs(ref).max())
+            assert res[i] == pytest.approx(np.linalg.norm(b[i] - A @ x[i], axis=0).max() / bnorm[i].max(), rel=1.0)
+
+
+def test_splu_batch_reuses_where_it_can_and_refactorises_the_rest_exactly():
+    mdp = make_gridworld(7, gamma=0.99, seed=3).mdp
+    S = mdp.num_states
+    g = torch.Generator().manual_seed(33)
+    logits = torch.randn(3, S, 5, generator=g)
+    kept = _kept_factors(mdp, torch.softmax(logits, -1))
+    steps = torch.tensor([1e-5, 30.0, 1e-5])[:, None, None]
+    pi = torch.softmax(logits + steps * torch.randn(logits.shape, generator=g), -1)
+    rhs = torch.randn(3, S, 4, generator=g, dtype=pi.dtype)
+    A = torch.eye(S, dtype=pi.dtype) - mdp.gamma * mdp.policy_matrix(pi)  # (3, S, S)
+    for transposed in (False, True):
+        X = linsolve.splu(mdp, linsolve.policy_matrix_values(mdp, pi), rhs, transposed=transposed, tol=1e-12)
+        assert rel_err(X, torch.linalg.solve(A.transpose(1, 2) if transposed else A, rhs)) < 1e-10
+        if not transposed:  # the nearby policies reused their factorisations, the far one got its own
+            cache = mdp.__dict__["_lu_cache"]
+            assert cache[0] is kept[0] and cache[2] is kept[2] and cache[1] is not kept[1]

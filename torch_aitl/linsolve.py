@@ -355,10 +355,21 @@ class _Assembly:
         self._sp = sp
 
     def data(self, vals: np.ndarray, gamma: float) -> np.ndarray:
-        data = np.zeros(self.nnz)
-        data[self.p_slot] = -gamma * vals
-        data[self.d_slot] += 1.0
+        """``A``'s stored values in CSR order: ``(nnz_A,)`` for ``vals (nnz,)``, or ``(B, nnz_A)`` for
+        ``vals (B, nnz)`` (every policy of a batch in one vectorised scatter)."""
+        data = np.zeros(vals.shape[:-1] + (self.nnz,))
+        data[..., self.p_slot] = -gamma * vals
+        data[..., self.d_slot] += 1.0
         return data
+
+    def block_csr(self, data: np.ndarray):
+        """The block-diagonal ``(B S, B S)`` CSR matrix of ``B`` policies' ``A`` (``data (B, nnz_A)``):
+        one sparse product applies every run's matrix to its own columns."""
+        B = data.shape[0]
+        off = (np.arange(B, dtype=np.int64) * self.nnz)[:, None]
+        indptr = np.concatenate([(self.indptr[:-1][None].astype(np.int64) + off).reshape(-1), [B * self.nnz]])
+        indices = (self.indices[None].astype(np.int64) + (np.arange(B, dtype=np.int64) * self.S)[:, None]).reshape(-1)
+        return self._sp.csr_matrix((data.reshape(-1), indices, indptr), shape=(B * self.S, B * self.S))
 
     def csr(self, data: np.ndarray):
         return self._sp.csr_matrix((data, self.indices, self.indptr), shape=(self.S, self.S))
@@ -459,6 +470,88 @@ def _preconditioned_gmres(op, solve, b: np.ndarray, bnorm: np.ndarray, tol: floa
     return x, res
 
 
+def _batched_preconditioned_gmres(op, solves, b: np.ndarray, bnorm: np.ndarray, tol: float, max_steps: int):
+    """:func:`_preconditioned_gmres` for ``n`` systems at once, each with its own kept factorisation.
+
+    ``op``: the block-diagonal ``(n S, n S)`` matrix of the ``n`` systems (one sparse product per
+    step for all of them); ``solves``: ``n`` functions, ``(S, C) -> (S, C)``, each system's kept
+    factorisation; ``b (n, S, C)``, ``bnorm (n, C)``. The triangular solves are per system (each
+    its own factorisation); the residuals, the Gram-Schmidt steps and the small least-squares
+    problems of all systems and columns are batched array operations. Each system stops (or
+    gives up) by :func:`_preconditioned_gmres`'s rules on its own.
+
+    With several columns a system whose refinement is predicted to fail is found with one solve
+    (of the sum of its normalised columns, whose first residual estimates the contraction)
+    instead of ``C``.
+
+    Returns ``(x (n, S, C), res (n,))``: each system's solution and worst relative residual.
+    """
+    n, S, C = b.shape
+    tiny = np.finfo(np.float64).tiny
+
+    def apply_op(X: np.ndarray) -> np.ndarray:
+        return (op @ X.reshape(n * S, C)).reshape(n, S, C)
+
+    def hopeless(res0: np.ndarray) -> np.ndarray:  # refinement's first residual predicts too many steps
+        with np.errstate(divide="ignore", invalid="ignore"):
+            steps = np.log(tol / res0) / np.log(res0)
+        return (res0 > tol) & ((res0 >= 1) | (steps > max_steps))
+
+    todo = np.ones(n, dtype=bool)
+    if C > 1 and max_steps >= 1:
+        probe = (b / bnorm[:, None, :]).sum(-1, keepdims=True)  # (n, S, 1)
+        xp = np.stack([solves[i](probe[i]) for i in range(n)])
+        rp = probe - (op @ xp.reshape(n * S, 1)).reshape(n, S, 1)
+        pres = np.linalg.norm(rp[..., 0], axis=1) / np.maximum(np.linalg.norm(probe[..., 0], axis=1), tiny)
+        todo = ~hopeless(pres)
+    x = np.zeros_like(b)
+    for i in np.flatnonzero(todo):
+        x[i] = solves[i](np.asfortranarray(b[i]))
+    r = b - apply_op(x)
+    beta = np.linalg.norm(r, axis=1)  # (n, C)
+    res0 = (beta / bnorm).max(1)  # (n,)
+    res = np.where(todo, res0, np.inf)
+    run = todo & (res0 > tol) & (max_steps >= 1)
+    if C > 1:
+        run &= ~hopeless(res0)
+    if not run.any():
+        return x, res
+    Vb = np.empty((max_steps + 1, n, S, C))  # every row is written before it is read
+    Z = np.zeros((max_steps, n, S, C))  # zero for a system that has stopped: it adds nothing to op @ Z
+    H = np.zeros((n, C, max_steps + 1, max_steps))
+    Vb[0] = np.where(run[:, None, None], r / np.maximum(beta, tiny)[:, None, :], 0.0)
+    ran = run.copy()
+    for j in range(max_steps):
+        for i in np.flatnonzero(run):
+            Z[j, i] = solves[i](np.asfortranarray(Vb[j, i]))
+        w = apply_op(Z[j])  # zero for the systems that stopped
+        for _ in range(2):  # classical Gram-Schmidt twice
+            h = np.einsum("knsc,nsc->nck", Vb[: j + 1], w)  # (n, C, j + 1)
+            w = w - np.einsum("knsc,nck->nsc", Vb[: j + 1], h)
+            H[:, :, : j + 1, j] += h
+        hn = np.linalg.norm(w, axis=1)  # (n, C)
+        H[:, :, j + 1, j] = hn
+        Vb[j + 1] = w / np.where(hn > tiny, hn, 1.0)[:, None, :]
+        k = j + 1
+        e1 = np.zeros((n, C, k + 1))
+        e1[..., 0] = beta
+        Hk = H[:, :, : k + 1, :k]
+        y = (np.linalg.pinv(Hk) @ e1[..., None])[..., 0]  # least squares, (n, C, k)
+        resid = np.linalg.norm(e1 - (Hk @ y[..., None])[..., 0], axis=-1)  # (n, C)
+        new = (resid / bnorm).max(1)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            rate = (new / res0) ** (1.0 / k)
+            more = np.log(tol / new) / np.log(np.maximum(rate, tiny))
+        ending = run & ((new <= tol) | (j == max_steps - 1) | ~(rate < 1) | (more > max_steps - k))
+        for i in np.flatnonzero(ending):
+            x[i] += np.einsum("ksc,ck->sc", Z[:k, i], y[i])
+        run &= ~ending
+        if not run.any():
+            break
+    true = (np.linalg.norm(b - apply_op(x), axis=1) / bnorm).max(1)  # the true residual
+    return x, np.where(ran, true, res)
+
+
 def splu(
     mdp: TabularMDP, values: Tensor, rhs: Tensor, *, transposed: bool = False, tol: float = 0.0
 ) -> Tensor:
@@ -490,28 +583,28 @@ def splu(
     out = np.empty_like(b)
     cache = mdp.__dict__.setdefault("_lu_cache", {})
     trans = "T" if transposed else "N"
-    for i in range(vals.shape[0]):  # one factorisation per policy is the unit of work
-        asm = _assembly(mdp, pat)
-        data = asm.data(vals[i], mdp.gamma)
-        A = asm.csr(data)
-        op = A.T if transposed else A
-        bi = np.asfortranarray(b[i])  # SuperLU solves column-major right-hand sides in place
-        bnorm = np.maximum(np.linalg.norm(bi, axis=0), np.finfo(np.float64).tiny)
-        x, lu = None, cache.get(i)
-        if lu is not None and tol > 0 and lu.shape == (S, S):
-            x, res = _preconditioned_gmres(op, lambda v: lu.solve(v, trans=trans), bi, bnorm, tol,
-                                           max(1, REUSE_SOLVES // bi.shape[1]))
-            if not res <= tol:
-                x = None
-        if x is None:
-            lu = _factor(mdp, spla, asm, data)
-            cache.pop(i, None)
-            # Bound what is kept by count and by memory (10^6 grid states: ~1 GB a factorisation).
-            while cache and (len(cache) >= LU_CACHE or sum(f.nbytes for f in cache.values()) + lu.nbytes > LU_CACHE_BYTES):
-                cache.pop(next(iter(cache)))
-            cache[i] = lu
-            x = lu.solve(bi, trans=trans)
-        out[i] = x
+    asm = _assembly(mdp, pat)
+    data = asm.data(vals, mdp.gamma)  # (B, nnz_A): every policy's matrix in one scatter
+    bnorm = np.maximum(np.linalg.norm(b, axis=1), np.finfo(np.float64).tiny)  # (B, C)
+    solved = np.zeros(vals.shape[0], dtype=bool)
+    # The positions with a kept factorisation: preconditioned GMRES for all of them at once.
+    reuse = [i for i in range(vals.shape[0]) if tol > 0 and i in cache and cache[i].shape == (S, S)]
+    if reuse:
+        op = asm.block_csr(data[reuse])
+        solves = [(lambda v, lu=cache[i]: lu.solve(v, trans=trans)) for i in reuse]
+        x, res = _batched_preconditioned_gmres(op.T if transposed else op, solves, b[reuse], bnorm[reuse], tol,
+                                               max(1, REUSE_SOLVES // b.shape[2]))
+        for k, i in enumerate(reuse):
+            if res[k] <= tol:
+                out[i], solved[i] = x[k], True
+    for i in map(int, np.flatnonzero(~solved)):  # one factorisation per policy is the unit of work
+        lu = _factor(mdp, spla, asm, data[i])
+        cache.pop(i, None)
+        # Bound what is kept by count and by memory (10^6 grid states: ~1 GB a factorisation).
+        while cache and (len(cache) >= LU_CACHE or sum(f.nbytes for f in cache.values()) + lu.nbytes > LU_CACHE_BYTES):
+            cache.pop(next(iter(cache)))
+        cache[i] = lu
+        out[i] = lu.solve(np.asfortranarray(b[i]), trans=trans)  # SuperLU solves column-major in place
     return torch.from_numpy(out).to(dtype=rhs.dtype)
 
 
