@@ -565,6 +565,8 @@ def splu(
     triangular solves. A new factorisation is made when the residual stops shrinking fast
     (by 2x per step), or its rate predicts more than :data:`MAX_REFINE` steps to ``tol``; ``tol = 0`` always
     factorises afresh. The result always meets ``tol`` (relative 2-norm residual per column).
+    All positions of the batch are assembled in one scatter, and those with a kept factorisation
+    are solved together (:func:`_batched_preconditioned_gmres`); the rest are factorised one by one.
 
     Args:
         values: ``(B, nnz)`` from :func:`policy_matrix_values`; ``rhs``: ``(B, S, C)``.
