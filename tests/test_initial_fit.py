@@ -11,6 +11,7 @@ import torch
 from torch_aitl.envs import make_car_world
 from torch_aitl.learners import (
     _mce_newton_parts,
+    batch_mce_irl_damped,
     batch_mce_irl_lbfgs,
     batch_mce_irl_newton,
     mce_log_likelihood,
@@ -97,8 +98,24 @@ def test_pretrain_default_is_newton_and_agrees_with_the_lbfgs_method(car):
     assert (new - old).norm() <= 1e-8 * old.norm()  # L-BFGS's own stopping error (tol 1e-9 on |g|)
 
 
+@pytest.mark.parametrize("tasks", [[0], [0, 1, 2, 3]])
+def test_damped_newton_reaches_the_same_optimum_as_newton(car, tasks):
+    world, tgt = car
+    mdp = world.mdp
+    starts = world.task_starts(tasks).reshape(-1)
+    mu = tgt.mu_expert[starts]
+    lam = batch_mce_irl_damped(mdp, mu, starts)
+    K = len(starts)
+    _, g, _ = _mce_newton_parts(mdp, lam[None], mu.mean(0)[None], _start_weights(mdp, starts, torch.full((K,), 1 / K)))
+    assert g.abs().max() <= 1e-9
+    ref = batch_mce_irl_newton(mdp, mu, starts)
+    assert (lam - ref).norm() <= 1e-6 * ref.norm()
+
+
 def test_bad_shapes_are_refused_by_name(car):
     world, tgt = car
     starts = world.task_starts([0, 1]).reshape(-1)
     with pytest.raises(ValueError, match="mu_demo"):
         batch_mce_irl_newton(world.mdp, tgt.mu_expert[starts][:, :3], starts)
+    with pytest.raises(ValueError, match="mu_demo, lam0: expected one fit"):
+        batch_mce_irl_damped(world.mdp, tgt.mu_expert[starts][None], starts)

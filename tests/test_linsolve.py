@@ -284,12 +284,14 @@ def test_batched_kept_factorisation_solves_equal_the_per_system_ones(C, transpos
     x, res = linsolve._batched_preconditioned_gmres(op.T if transposed else op, solves, b, bnorm, tol, max_steps)
     met = res <= tol
     assert met[0] and not met[3]  # a nearby one is solved, the far one is left to a factorisation
-    for i in range(4):
+    for i in range(4):  # each system alone: the same decisions and solutions as in the batch
         A = asm.csr(data[i])
         A = A.T if transposed else A
-        xi, ri = linsolve._preconditioned_gmres(A, solves[i], np.asfortranarray(b[i]), bnorm[i], tol, max_steps)
-        if C == 1:  # the same decisions (with several columns a one-column probe may give up sooner)
-            assert (ri <= tol) == met[i]
+        one = asm.block_csr(data[i:i + 1])
+        xi, ri = linsolve._batched_preconditioned_gmres(one.T if transposed else one, solves[i:i + 1], b[i:i + 1],
+                                                        bnorm[i:i + 1], tol, max_steps)
+        xi = xi[0]
+        assert (ri[0] <= tol) == met[i]
         if met[i]:
             ref = np.linalg.solve(A.toarray(), b[i])
             np.testing.assert_allclose(x[i], ref, rtol=0, atol=1e-10 * np.abs(ref).max())

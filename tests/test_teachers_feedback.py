@@ -110,6 +110,21 @@ def _cfg(**teacher):
             "teacher": {"name": "assistive", "feedback": "rollouts", "rollouts": 2, "demos_per_start": 2, **teacher}}
 
 
+def _resumed(exp, cfg, tmp_path):
+    """A new experiment of ``cfg`` loaded from ``exp``'s state as a checkpoint holds it
+    (runner.save_checkpoint: learner, teacher and the run streams' states, saved and loaded with
+    ``weights_only=True``: tensors and ints only)."""
+    state = (exp.learner.state_dict(), exp.teacher.state_dict(), exp.teacher.ctx.streams.state_dict(), exp.t)
+    torch.save(state, tmp_path / "state.pt")
+    state = torch.load(tmp_path / "state.pt", weights_only=True)
+    resumed = build_experiment(cfg)
+    resumed.learner.load_state_dict(state[0])
+    resumed.teacher.load_state_dict(state[1])
+    resumed.teacher.ctx.streams.load_state_dict(state[2])
+    resumed.t = state[3]
+    return resumed
+
+
 def test_batched_runs_equal_one_at_a_time_runs():
     batched = build_experiment(_cfg()).run()
     single = build_experiment(_cfg(), run_ids=[1]).run()
@@ -124,16 +139,7 @@ def test_resume_from_state_dicts_continues_exactly(tmp_path):
     first = build_experiment(_cfg())
     for _ in range(3):
         first.step()
-    # What a checkpoint holds (runner.save_checkpoint): learner, teacher and the run streams' states.
-    state = (first.learner.state_dict(), first.teacher.state_dict(), first.teacher.ctx.streams.state_dict(), first.t)
-    path = tmp_path / "state.pt"  # checkpoints load with weights_only=True: tensors and ints only
-    torch.save(state, path)
-    state = torch.load(path, weights_only=True)
-    resumed = build_experiment(_cfg())
-    resumed.learner.load_state_dict(state[0])
-    resumed.teacher.load_state_dict(state[1])
-    resumed.teacher.ctx.streams.load_state_dict(state[2])
-    resumed.t = state[3]
+    resumed = _resumed(first, _cfg(), tmp_path)
     for t in range(3, 6):
         row = resumed.step()
         assert torch.equal(row["task"], rows[t]["task"])
@@ -202,16 +208,8 @@ def test_on_a_world_with_cycles_the_estimates_warm_start_travels_in_the_state(tm
     first = build_experiment(cfg)
     for _ in range(2):
         first.step()
-    tstate = first.teacher.state_dict()
-    assert {"warm_lam", "warm_V"} <= set(tstate)
-    state = (first.learner.state_dict(), tstate, first.teacher.ctx.streams.state_dict(), first.t)
-    torch.save(state, tmp_path / "state.pt")
-    state = torch.load(tmp_path / "state.pt", weights_only=True)
-    resumed = build_experiment(cfg)
-    resumed.learner.load_state_dict(state[0])
-    resumed.teacher.load_state_dict(state[1])
-    resumed.teacher.ctx.streams.load_state_dict(state[2])
-    resumed.t = state[3]
+    assert {"warm_lam", "warm_V"} <= set(first.teacher.state_dict())
+    resumed = _resumed(first, cfg, tmp_path)
     for t in range(2, 5):
         row = resumed.step()
         for k in ("task", "lambda_dist", "eta_hat", "lambda_hat_dist", "objective"):

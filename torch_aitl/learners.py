@@ -662,6 +662,30 @@ def _mce_newton_parts(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Ten
     return f, g, 0.5 * (H + H.transpose(-1, -2))
 
 
+def _fit_problem(
+    mdp: TabularMDP, mu_demo: Tensor, starts: Tensor, weights: Tensor | None, lam0: Tensor | None,
+) -> tuple[Tensor, Tensor, Tensor, bool]:
+    """A batch MCE-IRL problem in the form the Newton fits use, its shapes checked.
+
+    Args: ``mu_demo (K, d)`` or ``(R, K, d)``, ``starts (K,)``, ``weights (K,)`` (default
+    uniform), ``lam0 (d,)`` or ``(R, d)`` (default 0).
+    Returns ``(lam (R, d), target (R, d), start_w (S,), single)``: a copy of the start, the
+    weighted demonstrations' feature counts, the start weights per state, and whether the call
+    was for one fit (no batch dimension anywhere).
+    """
+    starts = torch.as_tensor(starts, device=mdp.device).long()
+    K, d = starts.shape[0], mdp.num_features
+    if mu_demo.shape[-2:] != (K, d) or mu_demo.dim() not in (2, 3):
+        raise ValueError(f"mu_demo: expected (K, d) or (R, K, d) with (K, d) = ({K}, {d}), got {tuple(mu_demo.shape)}")
+    w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
+    lam = torch.zeros(d, dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.detach()
+    single = mu_demo.dim() == 2 and lam.dim() == 1
+    R = max(mu_demo.shape[0] if mu_demo.dim() == 3 else 1, lam.shape[0] if lam.dim() == 2 else 1)
+    target = (w[:, None] * mu_demo).sum(-2).expand(R, d)  # (R, d)
+    start_w = torch.zeros(mdp.num_states, dtype=mdp.dtype, device=mdp.device).index_add_(0, starts, w)
+    return lam.expand(R, d).clone(), target, start_w, single
+
+
 def batch_mce_irl_newton(
     mdp: TabularMDP,
     mu_demo: Tensor,
@@ -698,17 +722,8 @@ def batch_mce_irl_newton(
     Returns:
         ``(d,)`` or ``(R, d)`` fitted parameters (the batch shape of ``mu_demo`` / ``lam0``).
     """
-    starts = torch.as_tensor(starts, device=mdp.device).long()
-    K, d = starts.shape[0], mdp.num_features
-    if mu_demo.shape[-2:] != (K, d) or mu_demo.dim() not in (2, 3):
-        raise ValueError(f"mu_demo: expected (K, d) or (R, K, d) with (K, d) = ({K}, {d}), got {tuple(mu_demo.shape)}")
-    w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
-    lam = torch.zeros(d, dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.detach()
-    single = mu_demo.dim() == 2 and lam.dim() == 1
-    R = max(mu_demo.shape[0] if mu_demo.dim() == 3 else 1, lam.shape[0] if lam.dim() == 2 else 1)
-    lam = lam.expand(R, d).clone()
-    target = (w[:, None] * mu_demo).sum(-2).expand(R, d)  # (R, d)
-    start_w = torch.zeros(mdp.num_states, dtype=mdp.dtype, device=mdp.device).index_add_(0, starts, w)
+    lam, target, start_w, single = _fit_problem(mdp, mu_demo, starts, weights, lam0)
+    R = lam.shape[0]
     eps = torch.finfo(mdp.dtype).eps
     rel = 1e-9 if mdp.dtype == torch.float64 else 1e-4
     active = torch.ones(R, dtype=torch.bool, device=mdp.device)
@@ -774,14 +789,10 @@ def batch_mce_irl_damped(
     Returns:
         ``(d,)`` the fitted parameters.
     """
-    starts = torch.as_tensor(starts, device=mdp.device).long()
-    K, d = starts.shape[0], mdp.num_features
-    if mu_demo.shape != (K, d):
-        raise ValueError(f"mu_demo: expected (K, d) = ({K}, {d}), got {tuple(mu_demo.shape)}")
-    w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
-    lam = (torch.zeros(d, dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.detach().clone()).unsqueeze(0)
-    target = (w[:, None] * mu_demo).sum(-2).unsqueeze(0)  # (1, d)
-    start_w = torch.zeros(mdp.num_states, dtype=mdp.dtype, device=mdp.device).index_add_(0, starts, w)
+    lam, target, start_w, single = _fit_problem(mdp, mu_demo, starts, weights, lam0)
+    if not single:
+        raise ValueError(f"mu_demo, lam0: expected one fit ((K, d) and (d,)), got {tuple(mu_demo.shape)} and "
+                         f"{None if lam0 is None else tuple(lam0.shape)}")
     rel = 1e-9 if mdp.dtype == torch.float64 else 1e-4
     eps = torch.finfo(mdp.dtype).eps
     warm: dict = {}

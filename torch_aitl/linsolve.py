@@ -26,7 +26,6 @@ gradient of the right-hand side is the transposed solve and that of the policy i
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass
 
@@ -412,73 +411,22 @@ def _factor(mdp: TabularMDP, spla, asm: _Assembly, data: np.ndarray) -> _Factor:
     return _Factor(spla.splu(asm.permuted_csc(data), permc_spec="NATURAL", **opts), asm.q)
 
 
-def _preconditioned_gmres(op, solve, b: np.ndarray, bnorm: np.ndarray, tol: float, max_steps: int):
-    """GMRES for ``op x = b`` (``b (S, C)``, every column its own Krylov space) right-preconditioned
-    by ``solve`` (a kept factorisation of a nearby matrix), from ``x = solve(b)``.
-
-    Returns ``(x, worst relative residual)``; gives up (returns what it has) when the residual
-    does not shrink fast enough to reach ``tol`` within ``max_steps`` preconditioned steps, the
-    point where a new factorisation is cheaper. At a policy close to the factorised one this is
-    iterative refinement (one step per digit group); where refinement would stall or diverge
-    (the policy moved too far) the Krylov space still converges in a few steps.
-    """
-    x = solve(b)
-    r = b - op @ x
-    beta = np.linalg.norm(r, axis=0)  # (C,)
-    res0 = float((beta / bnorm).max())
-    if res0 <= tol or max_steps < 1:
-        return x, res0
-    S, C = b.shape
-    # With several columns a step costs several solves: skip the attempt when the first residual,
-    # which estimates refinement's contraction (r = (A_old - A) x), predicts more steps than allowed.
-    if C > 1 and (res0 >= 1 or math.log(tol / res0) / math.log(res0) > max_steps):
-        return x, res0
-    tiny = np.finfo(np.float64).tiny
-    Vb = np.zeros((max_steps + 1, S, C))
-    Z = np.zeros((max_steps, S, C))
-    H = np.zeros((C, max_steps + 1, max_steps))
-    Vb[0] = r / np.maximum(beta, tiny)
-    res = res0
-    for j in range(max_steps):
-        Z[j] = solve(np.asfortranarray(Vb[j]))
-        w = op @ Z[j]
-        for _ in range(2):  # classical Gram-Schmidt twice
-            h = np.einsum("ksc,sc->ck", Vb[: j + 1], w)  # (C, j + 1)
-            w = w - np.einsum("ksc,ck->sc", Vb[: j + 1], h)
-            H[:, : j + 1, j] += h
-        hn = np.linalg.norm(w, axis=0)
-        H[:, j + 1, j] = hn
-        Vb[j + 1] = w / np.where(hn > tiny, hn, 1.0)
-        # Least squares per column: min || beta e1 - H y ||.
-        k = j + 1
-        e1 = np.zeros((C, k + 1))
-        e1[:, 0] = beta
-        y = np.stack([np.linalg.lstsq(H[c, : k + 1, :k], e1[c], rcond=None)[0] for c in range(C)])  # (C, k)
-        resid = np.linalg.norm(e1[:, :, None] - H[:, : k + 1, :k] @ y[:, :, None], axis=(1, 2))
-        new = float((resid / bnorm).max())
-        if new <= tol or j == max_steps - 1:
-            res = new
-            break
-        # Rate so far: give up when it predicts more steps than are left.
-        rate = (new / res0) ** (1.0 / k)
-        if not rate < 1 or math.log(tol / new) / math.log(max(rate, tiny)) > max_steps - k:
-            res = new
-            break
-        res = new
-    x = x + np.einsum("ksc,ck->sc", Z[:k], y)
-    res = float((np.linalg.norm(b - op @ x, axis=0) / bnorm).max())  # the true residual
-    return x, res
-
-
 def _batched_preconditioned_gmres(op, solves, b: np.ndarray, bnorm: np.ndarray, tol: float, max_steps: int):
-    """:func:`_preconditioned_gmres` for ``n`` systems at once, each with its own kept factorisation.
+    """GMRES for ``n`` systems ``A_i x_i = b_i`` at once, each right-preconditioned by its own kept
+    factorisation of a nearby matrix, from ``x_i = solve_i(b_i)`` (every column its own Krylov space).
+
+    At a policy close to the factorised one this is iterative refinement (one step per digit
+    group); where refinement would stall or diverge (the policy moved too far) the Krylov space
+    still converges in a few steps. A system gives up (returns what it has) when its residual
+    does not shrink fast enough to reach ``tol`` within ``max_steps`` preconditioned steps, the
+    point where a new factorisation is cheaper.
 
     ``op``: the block-diagonal ``(n S, n S)`` matrix of the ``n`` systems (one sparse product per
     step for all of them); ``solves``: ``n`` functions, ``(S, C) -> (S, C)``, each system's kept
     factorisation; ``b (n, S, C)``, ``bnorm (n, C)``. The triangular solves are per system (each
     its own factorisation); the residuals, the Gram-Schmidt steps and the small least-squares
     problems of all systems and columns are batched array operations. Each system stops (or
-    gives up) by :func:`_preconditioned_gmres`'s rules on its own.
+    gives up) on its own.
 
     With several columns a system whose refinement is predicted to fail is found with one solve
     (of the sum of its normalised columns, whose first residual estimates the contraction)
