@@ -114,6 +114,9 @@ def _exit_now(code) -> None:
 
 
 if __name__ == "__main__":
+    from torch_aitl.composes import share_mode_compose
+
+    share_mode_compose(multirun=any(a == "-m" or a.startswith("--mu") for a in sys.argv[1:]))  # one compose, not two
     try:
         main()
     except SystemExit as exit_:  # Hydra's errors and run_jobs' statuses (docs/runs.md)

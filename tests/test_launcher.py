@@ -44,29 +44,6 @@ def test_jobs_batch_when_they_differ_only_in_teacher_init_tasks_seed_or_learner(
     assert _groups(["a", None, "b", "a", None, "b"]) == [[0, 3], [1], [2, 5], [4]]
 
 
-def test_compose_once_hands_the_second_call_a_copy_of_the_first_compose():
-    from omegaconf import OmegaConf
-
-    from torch_aitl.launcher import compose_once
-
-    class Loader:  # a config loader's one method the launcher uses
-        calls = 0
-
-        def load_sweep_config(self, master, overrides):
-            Loader.calls += 1
-            return OmegaConf.create({"job": {"overrides": list(overrides), "compose": Loader.calls}})
-
-    loader, master = Loader(), OmegaConf.create({"hydra": {}})
-    compose_once(loader)
-    compose_once(loader)  # idempotent
-    checked = loader.load_sweep_config(master, ["teacher=agnostic"])  # the sweeper's check
-    checked.job.compose = -1  # whatever the first caller does to its config
-    launched = loader.load_sweep_config(master, ["teacher=agnostic"])  # the launch: no second compose
-    assert Loader.calls == 1 and launched.job.compose == 1 and list(launched.job.overrides) == ["teacher=agnostic"]
-    assert loader.load_sweep_config(master, ["teacher=agnostic"]).job.compose == 2  # once only
-    assert loader.load_sweep_config(master, ["teacher=assistive"]).job.compose == 3  # other overrides: composed
-
-
 def _files(d):
     return sorted(p.name for p in Path(d).iterdir())
 

@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from .rundir import RunDirLocked, lock_run_dir, write_job_config
 
-__all__ = ["BATCHABLE", "JobSpec", "run_jobs", "batch_key", "compose_once", "launch"]
+__all__ = ["BATCHABLE", "JobSpec", "run_jobs", "batch_key", "launch"]
 
 log = logging.getLogger(__name__)
 
@@ -151,36 +151,6 @@ def _groups(keys: Sequence[str | None]) -> list[list[int]]:
     for i, k in enumerate(keys):
         groups.setdefault(("alone", i) if k is None else k, []).append(i)
     return list(groups.values())
-
-
-def compose_once(config_loader) -> None:
-    """Let ``config_loader`` compose each sweep job's config once where Hydra composes it twice.
-
-    Hydra's sweeper composes every job of a batch to check that it can
-    (``Sweeper.validate_batch_is_legal``), then the launcher composes the same jobs again, at
-    about 0.1 s a job. After this, the first ``load_sweep_config(master, overrides)`` keeps a copy
-    of what it composed and the next call with the same master config and overrides takes that
-    copy (once), with the master config's resolver cache copied into it again, as a fresh compose
-    would. A config is a function of the files, the master config and the overrides, none of
-    which changes in between.
-    """
-    if getattr(config_loader, "_aitl_compose_once", False):
-        return
-    compose = config_loader.load_sweep_config
-    kept: dict[tuple[int, tuple[str, ...]], DictConfig] = {}
-
-    def load_sweep_config(master_config: DictConfig, sweep_overrides: list[str]) -> DictConfig:
-        key = (id(master_config), tuple(sweep_overrides))
-        cfg = kept.pop(key, None)
-        if cfg is not None:
-            OmegaConf.copy_cache(from_config=master_config, to_config=cfg)
-            return cfg
-        cfg = compose(master_config, sweep_overrides)
-        kept[key] = copy.deepcopy(cfg)  # the caller may change its own
-        return cfg
-
-    config_loader.load_sweep_config = load_sweep_config
-    config_loader._aitl_compose_once = True
 
 
 def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> list:

@@ -32,10 +32,10 @@ class BatchedLauncher(Launcher):
         self.hydra_context: Optional[Any] = None
 
     def setup(self, *, hydra_context, task_function, config) -> None:
-        from torch_aitl.launcher import compose_once
+        from torch_aitl.composes import share_composes
 
         self.config, self.hydra_context, self.task_function = config, hydra_context, task_function
-        compose_once(hydra_context.config_loader)  # the sweeper's check and the launch share each job's compose
+        share_composes(hydra_context.config_loader)  # each job composed once, for the sweeper's check and the launch
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int):
         from torch_aitl.launcher import launch
