@@ -335,6 +335,64 @@ def test_memory_estimate_bounds_the_measured_peak():
         assert peak < estimate < 20 * peak + (300 << 20), (teacher, peak, estimate)
 
 
+def _grid_npz(path, n=12):
+    import numpy as np
+
+    from torch_aitl.envs.gridworld import make_gridworld
+    from torch_aitl.io import save_mdp
+
+    w = make_gridworld(n, gamma=0.99, seed=0)
+    save_mdp(path, w.mdp)
+    with np.load(path) as f:
+        arrays = dict(f)
+    np.savez(path, **arrays, true_weights=np.linspace(-1, 1, w.mdp.num_features))
+    return path
+
+
+def test_a_tabular_world_is_sized_once_built_and_refused_before_its_target(tmp_path, monkeypatch):
+    from torch_aitl.experiment import build_world
+
+    world_cfg = ["env=npz", f"env.path={_grid_npz(tmp_path / 'g.npz')}", "steps=3"]
+    cfg = _compose(world_cfg)
+    assert runner.estimate_memory(cfg) is None  # not from the config alone
+    world = build_world(cfg)
+    sizes = {t: runner.estimate_memory(_compose([*world_cfg, f"teacher={t}"]), world)
+             for t in ("assistive", "agnostic", "curriculum")}
+    assert sizes["agnostic"] < sizes["assistive"] < sizes["curriculum"]  # no pool < a pool < a pool and its codes
+    more = runner.estimate_memory(_compose([*world_cfg, "runs=60"]), world)
+    assert more - sizes["assistive"] >= 30 * 8 * 3 * world.mdp.num_states * (world.mdp.num_actions + 2 * 8)
+    big = _compose([*world_cfg, "runs=100000"])
+    monkeypatch.setattr(runner, "available_memory", lambda: 2 << 30)
+    monkeypatch.setattr(runner, "build_experiment", lambda *a, **k: pytest.fail("built past the memory check"))
+    with pytest.raises(ValueError, match=r"runs=100000 .*needs about [0-9.]+ GiB .*2\.0 GiB available"):
+        run(big, str(tmp_path / "run"))
+
+
+@pytest.mark.slow  # the refusal itself: test_a_tabular_world_is_sized_once_built_and_refused_before_its_target
+def test_tabular_memory_estimate_bounds_the_measured_peak(tmp_path):
+    """On a gridworld with cycles the estimate bounds the peak RSS of a whole train.py run, and not wildly."""
+    path = _grid_npz(tmp_path / "g.npz", n=20)
+    code = ("import sys; from hydra import compose, initialize_config_dir; from torch_aitl.experiment import "
+            "build_world; from torch_aitl.runner import estimate_memory\n"
+            f"with initialize_config_dir(config_dir={str(ROOT / 'conf')!r}, version_base='1.3'):\n"
+            "    cfg = compose('config', overrides=sys.argv[1:])\n"
+            "print(estimate_memory(cfg, build_world(cfg)))")
+    for teacher in ("agnostic", "assistive"):
+        args = ["env=npz", f"env.path={path}", f"teacher={teacher}", "steps=3"]
+        estimate = int(subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, env=ENV,
+                                      timeout=300, check=True).stdout)
+        # The peak RSS of train.py's process, measured by a fresh parent (its only child).
+        measure = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL); "
+                   "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
+        res = subprocess.run([sys.executable, "-c", measure, sys.executable, str(ROOT / "train.py"), *args,
+                              f"hydra.run.dir={tmp_path / teacher}", "logging.progress=false",
+                              "logging.figures=false"], capture_output=True, text=True, env=ENV, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+        peak = int(res.stdout) * 1024
+        print(teacher, "peak", peak, "estimate", estimate)
+        assert peak < estimate < 2 * peak, (teacher, peak, estimate)
+
+
 def test_train_refuses_a_run_too_big_for_memory_before_computing(tmp_path):
     t0 = time.perf_counter()
     res = _train(tmp_path, f"hydra.run.dir={tmp_path / 'run'}", "runs=100000000", "logging.progress=false")

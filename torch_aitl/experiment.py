@@ -27,7 +27,7 @@ from .rewards import FunctionalReward, make_reward_model
 from .targets import Target, expert_policy_for, linear_target_from_config, make_neural_target
 from .teachers import RunStreams, Teacher, TeachingContext, make_teacher
 
-__all__ = ["Experiment", "History", "Probes", "run_batched", "build_experiment", "build_experiments", "init_starts"]
+__all__ = ["Experiment", "History", "Probes", "run_batched", "build_world", "build_experiment", "build_experiments", "init_starts"]
 
 METRICS = ("lambda_dist", "reward_dist", "reward_dist_id", "value_gap")
 
@@ -310,6 +310,18 @@ def _neural_parts(c: Config, world: World, starts: Tensor, streams: RunStreams, 
     return target, learner
 
 
+def _world_key(c: Config) -> tuple:
+    return ("world", repr(c.env), c.dtype, c.device)
+
+
+def build_world(cfg: Any, *, shared: dict | None = None) -> World:
+    """The world of ``cfg``, the first thing :func:`build_experiment` builds (with ``shared``, the
+    cache both take: built once per ``env`` section), e.g. to size a run up front
+    (:func:`torch_aitl.runner.check_memory`) before the target and the teacher's pools exist."""
+    c = load_config(cfg)
+    return _memo(shared, _world_key(c), lambda: make_world(c.env, dtype=c.torch_dtype, device=c.device))
+
+
 def build_experiment(cfg: Any, run_ids: list[int] | None = None, *, shared: dict | None = None) -> Experiment:
     """Build an :class:`Experiment` from a config (a Hydra config, a mapping or a
     :class:`~torch_aitl.config.Config`; checked by :func:`~torch_aitl.config.load_config` first).
@@ -319,11 +331,11 @@ def build_experiment(cfg: Any, run_ids: list[int] | None = None, *, shared: dict
     initial parameters across experiments with the same sections of the config.
     """
     c = load_config(cfg)
-    dtype, device = c.torch_dtype, c.device
+    device = c.device
     run_ids = list(range(c.runs)) if run_ids is None else list(run_ids)
     R = len(run_ids)
-    world_key = ("world", repr(c.env), c.dtype, device)
-    world = _memo(shared, world_key, lambda: make_world(c.env, dtype=dtype, device=device))
+    world_key = _world_key(c)
+    world = build_world(c, shared=shared)
     mdp = world.mdp
     streams = RunStreams(c.seed, run_ids, device=device)
     starts = init_starts(world, c.init_tasks)

@@ -34,7 +34,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .config import LoggingConfig
-from .experiment import Experiment, build_experiment, run_batched
+from .experiment import Experiment, build_experiment, build_world, run_batched
 from .records import MetricsLog, TensorBoardLog, format_header, format_rows, tensorboard_last_step
 
 __all__ = ["CHECKPOINT", "RESUME_OVERRIDABLE", "Interrupted", "save_checkpoint", "load_checkpoint",
@@ -220,42 +220,78 @@ def available_memory() -> int | None:
         return None
 
 
-def estimate_memory(cfg: DictConfig) -> int | None:
-    """Bytes a car-world run of ``cfg`` holds at its peak (``None`` for worlds it cannot size up front).
+def estimate_memory(cfg: DictConfig, world=None) -> int | None:
+    """Bytes a run of ``cfg`` holds at its peak (``None`` where it cannot be sized).
 
-    Per run: the teacher's pre-drawn uniforms and demonstrations ``(T, 2H + 1 + d)``, the
-    learner's policy, values and feature expectations ``(S, A + d)`` with the solver's temporaries,
-    the assistive pool ``(K N, d + 2H)``, and the logged rows ``(T, C)`` held three times (history,
-    log, checkpoint); each float 8 bytes. The factors were calibrated on peak RSS (docs/runs.md).
+    A car world is sized from ``cfg`` alone. Per run: the teacher's pre-drawn uniforms and
+    demonstrations ``(T, 2H + 1 + d)``, the learner's policy, values and feature expectations
+    ``(S, A + d)`` with the solver's temporaries, the assistive pool ``(K N, d + 2H)``, and the
+    logged rows ``(T, C)`` held three times (history, log, checkpoint); each float 8 bytes, plus
+    200 MiB.
+
+    Any other world needs its ``world`` (:func:`torch_aitl.experiment.build_world`; the MDP
+    itself is then already in memory). Per run: policy, values and feature expectations
+    ``(S, A + 2d + 4)`` three times, the expert pool's discounted counts ``(K M, d)`` (``K``
+    start states, ``M = teacher.demos_per_start``), for the agnostic and blackbox teachers their
+    pre-drawn uniforms ``(T, H + 1)`` twice, for the curriculum teacher its pool's ``(s, a)``
+    codes ``(K M H)`` (int32) twice; once: three chunks of ``POOL_CHUNK_BYTES`` when a pool is
+    drawn, the kept LU factorisations of an MDP with cycles (``72 S^1.2`` bytes each, the fill
+    of a 2D grid's, one per run up to ``linsolve.LU_CACHE_BYTES``), and 600 MiB (imports, the
+    world). The factors are calibrated on peak RSS of gridworld runs (docs/own-mdp-cli.md).
     """
     env = OmegaConf.select(cfg, "env") or {}
-    if str(env.get("name", "car")) not in ("car", "car_nonlinear"):
-        return None
-    from .envs.car_world import ACTIONS, FEATURE_NAMES
-
-    lanes = env.get("lanes")
-    K = (len(lanes) if lanes is not None else 8) * int(env.get("lanes_per_task", 1) or 1)
-    rows = int(env.get("rows", 10))
-    S, A, d, H = K * rows * 2 + 1, len(ACTIONS), len(FEATURE_NAMES), rows + 1
     R, T = int(cfg.runs), int(cfg.steps)
-    N = int(OmegaConf.select(cfg, "teacher.demos_per_start", default=0) or 0)
-    C = 20
-    per_run = T * (2 * H + 1 + d) + 8 * S * (A + d) + 3 * K * (N + 1) * (d + 2 * H) + 3 * (T + 1) * C
-    return 8 * R * per_run + (200 << 20)
+    M = int(OmegaConf.select(cfg, "teacher.demos_per_start", default=0) or 0)
+    if str(env.get("name", "car")) in ("car", "car_nonlinear"):
+        from .envs.car_world import ACTIONS, FEATURE_NAMES
+
+        lanes = env.get("lanes")
+        K = (len(lanes) if lanes is not None else 8) * int(env.get("lanes_per_task", 1) or 1)
+        rows = int(env.get("rows", 10))
+        S, A, d, H = K * rows * 2 + 1, len(ACTIONS), len(FEATURE_NAMES), rows + 1
+        C = 20
+        per_run = T * (2 * H + 1 + d) + 8 * S * (A + d) + 3 * K * (M + 1) * (d + 2 * H) + 3 * (T + 1) * C
+        return 8 * R * per_run + (200 << 20)
+    if world is None:
+        return None
+    from . import linsolve
+    from .teachers import POOL_CHUNK_BYTES
+
+    mdp = world.mdp
+    S, A, d, H = mdp.num_states, mdp.num_actions, mdp.num_features, int(world.horizon)
+    K = int((mdp.initial > 0).sum())
+    teacher = str(OmegaConf.select(cfg, "teacher.name", default=""))
+    per_run = 8 * (3 * S * (A + 2 * d + 4) + K * M * d)
+    if teacher in ("agnostic", "blackbox"):
+        per_run += 16 * T * (H + 1)
+    if teacher == "curriculum":
+        per_run += 8 * K * M * H
+    once = (600 << 20) + (3 * POOL_CHUNK_BYTES if M > 0 else 0)
+    if mdp.depth is None:  # cycles: the solver keeps one factorisation per run
+        once += int(min(linsolve.LU_CACHE_BYTES, min(R, linsolve.LU_CACHE) * 72 * S ** 1.2))
+    return R * per_run + once
 
 
-def check_memory(cfg: DictConfig | Sequence[DictConfig]) -> None:
+def _fixed_memory(cfg: DictConfig) -> int:
+    """What :func:`estimate_memory` counts once per process for ``cfg``'s world (the rest is per job)."""
+    env = OmegaConf.select(cfg, "env") or {}
+    return (200 << 20) if str(env.get("name", "car")) in ("car", "car_nonlinear") else (600 << 20)
+
+
+def check_memory(cfg: DictConfig | Sequence[DictConfig], worlds: Sequence | None = None) -> None:
     """Refuse, naming ``runs``, a run whose estimate exceeds the memory available now.
 
     A sequence of configs is one batched program: their estimates add up (less the fixed
-    overhead, which the one process pays once).
+    overhead, which the one process pays once). ``worlds``: each config's built world, for worlds
+    other than the car worlds (:func:`estimate_memory`); without them those are not checked.
     """
     cfgs = list(cfg) if isinstance(cfg, (list, tuple)) else [cfg]
-    needs = [estimate_memory(c) for c in cfgs]
+    worlds = list(worlds) if worlds is not None else [None] * len(cfgs)
+    needs = [estimate_memory(c, w) for c, w in zip(cfgs, worlds)]
     have = available_memory()
     if any(n is None for n in needs) or have is None:
         return
-    need = sum(needs) - (len(needs) - 1) * (200 << 20)
+    need = sum(needs) - sum(_fixed_memory(c) for c in cfgs[1:])
     if need > have:
         c = cfgs[0]
         jobs = f" in {len(cfgs)} batched jobs" if len(cfgs) > 1 else ""
@@ -485,8 +521,10 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
 
 
 def _run_many(cfgs, out_dirs, state, started, worker) -> list[dict[str, Any]]:
+    shared: dict = {}  # build_experiment's sharing (the world first: sized before anything else is built)
+    check_memory(cfgs, [build_world(c, shared=shared) for c in cfgs])
     if state is not None:
-        exp = build_experiment(cfgs[0], run_ids=state["run_ids"])
+        exp = build_experiment(cfgs[0], run_ids=state["run_ids"], shared=shared)
         exp.learner.load_state_dict(state["learner"])
         exp.teacher.load_state_dict(state["teacher"])
         exp.teacher.ctx.streams.load_state_dict(state["rng"]["streams"])
@@ -494,7 +532,6 @@ def _run_many(cfgs, out_dirs, state, started, worker) -> list[dict[str, Any]]:
         exp.t = int(state["step"])
         exps = [exp]
     else:
-        shared: dict = {}  # build_experiments' sharing, through this module's build_experiment
         exps = [build_experiment(c, shared=shared) for c in cfgs]
     jobs = [_Job(c, d, e, state, started) for c, d, e in zip(cfgs, out_dirs, exps)]
 
