@@ -345,7 +345,7 @@ def test_an_interrupted_run_on_a_world_with_cycles_resumes_to_identical_metrics(
     from torch_aitl import runner
 
     m = write_world(tmp_path / "M.npz")
-    for teacher in (["teacher=assistive"], ["teacher=assistive", "teacher.feedback=rollouts", "teacher.fit_lr=0.1"]):
+    for teacher in (["teacher=assistive"], ["teacher=assistive", "teacher.feedback=rollouts"]):
         over = ["env=npz", f"env.path={m}", *teacher, "runs=3", "steps=12", "logging.flush_every=4",
                 "logging.figures=false", *QUIET]
 

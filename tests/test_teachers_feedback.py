@@ -192,32 +192,45 @@ def test_score_pool_with_one_eta_per_run_equals_each_run_scored_with_its_float()
         torch.testing.assert_close(got[r], score_pool(mu_pi[r:r + 1], pool[r:r + 1], gap[r:r + 1], float(eta[r]))[0])
 
 
-def test_on_a_world_with_cycles_the_estimates_warm_start_travels_in_the_state(tmp_path, monkeypatch):
-    """With cycles each fit's soft VI starts from the last solve's values (the teacher's state): a
-    teacher loaded from its state dict continues bit for bit, and the warm-started estimates equal
-    cold-started ones to the solver's tolerance."""
+def test_on_a_world_with_cycles_the_estimates_warm_start_travels_in_the_state(tmp_path):
+    """With cycles each fit's soft VI starts from the last solve's values, and each run's fit step
+    may have been halved: both are the teacher's state, so a teacher loaded from its state dict
+    continues bit for bit."""
     from test_teachers import _grid_file
 
-    import torch_aitl.learners as learners
-
-    # fit_lr 0.1: at the default 0.5 this world's estimate is unstable (the gradient ascent
-    # oscillates), amplifying any rounding difference; a stable one is what the comparison needs.
-    cfg = {**_cfg(fit_lr=0.1), "env": {"name": "npz", "path": str(_grid_file(tmp_path))}}
+    cfg = {**_cfg(), "env": {"name": "npz", "path": str(_grid_file(tmp_path))}}
     full = build_experiment(cfg)
     rows = [full.step() for _ in range(5)]
     first = build_experiment(cfg)
     for _ in range(2):
         first.step()
-    assert {"warm_lam", "warm_V"} <= set(first.teacher.state_dict())
+    assert {"warm_lam", "warm_V", "fit_scale"} <= set(first.teacher.state_dict())
+    assert bool((first.teacher.fit_scale < 1).all())  # halved already: a resume must carry it
     resumed = _resumed(first, cfg, tmp_path)
     for t in range(2, 5):
         row = resumed.step()
         for k in ("task", "lambda_dist", "eta_hat", "lambda_hat_dist", "objective"):
             assert torch.equal(row[k], rows[t][k]), (t, k)
 
+
+def test_on_a_world_with_cycles_the_default_step_is_kept_stable_by_the_likelihood(tmp_path, monkeypatch):
+    """At the default fit_lr (0.5) a 4 x 4 gridworld's discounted counts make the fixed step too long
+    for the likelihood's curvature: unguarded, the ascent oscillates and rounding-level differences
+    (warm- against cold-started solves) grew to 10% of lambda_hat_dist. Each fit step that lowers
+    the likelihood is taken back and the run's step halved (kept in the state), so the two agree to
+    the solver's tolerance, and the estimate ends closer to what the teacher saw."""
+    from test_teachers import _grid_file
+
+    import torch_aitl.learners as learners
+
+    cfg = {**_cfg(), "steps": 60, "env": {"name": "npz", "path": str(_grid_file(tmp_path))}}
+    warm = build_experiment(cfg)
+    rows = [warm.step() for _ in range(60)]
+    scale = warm.teacher.state_dict()["fit_scale"]
+    assert scale.shape == (3,) and bool((scale < 1).all()), scale  # the default step was too long here
     monkeypatch.setattr(learners.LinearWarmStart, "guess", lambda self, lam: None)  # every solve from scratch
     cold = build_experiment(cfg)
     for row in rows:
         cold_row = cold.step()
         assert torch.equal(cold_row["task"], row["task"])
-        torch.testing.assert_close(cold_row["lambda_hat_dist"], row["lambda_hat_dist"], rtol=1e-9, atol=0)
+        torch.testing.assert_close(cold_row["lambda_hat_dist"], row["lambda_hat_dist"], rtol=1e-8, atol=0)

@@ -569,7 +569,7 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
     """
 
     extra_names = ("objective", "eta_hat", "lambda_hat_dist")
-    _STATE = ("lam_hat", "c", "h", "Z", "num", "den", "eta_hat", "g_prev", "keep_prev")
+    _STATE = ("lam_hat", "c", "h", "Z", "num", "den", "eta_hat", "g_prev", "keep_prev", "fit_scale")
 
     def __init__(self, ctx: TeachingContext, demos_per_start: int = AssistiveConfig.demos_per_start,
                  include_expected: bool = AssistiveConfig.include_expected, *,
@@ -598,6 +598,7 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
         self.eta_hat = torch.full((R,), self.eta0, **z)
         self.g_prev = torch.zeros(R, d, **z)
         self.keep_prev = torch.zeros(R, dtype=torch.bool, device=mdp.device)
+        self.fit_scale = torch.ones(R, **z)  # halved where a fit step lowered the likelihood (fit)
         self.t_prev = 0  # the step of the last choice (0: none yet)
         self._solve = LinearWarmStart(mdp)  # the estimate moves a little per step: warm-started soft VI
 
@@ -616,11 +617,31 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
         return mu, hist
 
     def fit(self, lam: Tensor, iters: int, radius: float) -> Tensor:
-        """``iters`` projected gradient steps on the causal log-likelihood of what was seen, from ``lam (R, d)``."""
+        """``iters`` projected gradient steps on the causal log-likelihood of what was seen, from ``lam (R, d)``.
+
+        The step is ``fit_lr * fit_scale`` (``fit_scale (R,)`` starts at 1). Where the solve has
+        soft values (an MDP with cycles, whose discounted counts can make ``fit_lr`` too long a
+        step for the likelihood's curvature) the likelihood ``lam . c / Z - sum_s h_s / Z V(s)``
+        (concave, with the gradient used) guards every step: a step that lowers it by more than
+        ``1e-9`` relative is taken back and that run's ``fit_scale`` halved, for good. Where no
+        step is taken back, and on MDPs of bounded depth, this is plain gradient ascent.
+        """
         c, p = self.c / self.Z[:, None], self.h / self.Z[:, None]
+        kept = None  # with soft values: (lam, gradient, likelihood) of the last point kept
         for _ in range(iters):
-            mu = self._solve(lam).mu  # (R, S, d)
-            lam = project_ball(lam + self.fit_lr * (c - torch.einsum("rs,rsd->rd", p, mu)), radius)
+            st = self._solve(lam)
+            grad = c - torch.einsum("rs,rsd->rd", p, st.mu)  # (R, d)
+            if st.V is not None:
+                like = (lam * c).sum(-1) - (p * st.V).sum(-1)  # (R,)
+                if kept is not None:
+                    worse = like < kept[2] - 1e-9 * (1 + kept[2].abs())
+                    if bool(worse.any()):
+                        self.fit_scale = torch.where(worse, 0.5 * self.fit_scale, self.fit_scale)
+                        lam = torch.where(worse[:, None], kept[0], lam)
+                        grad = torch.where(worse[:, None], kept[1], grad)
+                        like = torch.where(worse, kept[2], like)
+                kept = (lam, grad, like)
+            lam = project_ball(lam + (self.fit_lr * self.fit_scale)[:, None] * grad, radius)
         return lam
 
     def choose(self, learner, t):
@@ -661,6 +682,8 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
 
     def load_state_dict(self, state: dict) -> None:
         for k in self._STATE:
+            if k == "fit_scale" and k not in state:  # a checkpoint from before the step was guarded
+                continue
             v = state[k]
             setattr(self, k, v.to(device=self.lam_hat.device, dtype=getattr(self, k).dtype))
         self.t_prev = int(state["t_prev"])
