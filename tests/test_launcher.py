@@ -123,9 +123,11 @@ def test_a_batched_group_with_a_bad_config_runs_nothing(tmp_path):
 
 
 def _modules_after_run(tmp_path, *overrides):
-    """Which of torch._dynamo and matplotlib a train.py process had imported when it exited."""
+    """Which of torch._dynamo, matplotlib and TensorBoard's writer (``torch.utils.tensorboard``, with
+    ``absl``) a train.py process had imported when it exited."""
     code = ("import atexit, runpy, sys\n"
-            "atexit.register(lambda: print('MODULES', int('torch._dynamo' in sys.modules), int('matplotlib' in sys.modules)))\n"
+            "atexit.register(lambda: print('MODULES', *(int(m in sys.modules) for m in ('torch._dynamo', 'matplotlib', "
+            "'torch.utils.tensorboard', 'absl'))))\n"
             f"sys.argv = ['train.py', *{list(overrides)!r}]\n"
             f"runpy.run_path({str(ROOT / 'train.py')!r}, run_name='__main__')\n")
     res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300, env=ENV)
@@ -136,16 +138,18 @@ def _modules_after_run(tmp_path, *overrides):
 
 def test_the_default_run_imports_neither_dynamo_nor_matplotlib_without_figures(tmp_path):
     # The default initial fit (Newton, no torch.optim): no torch._dynamo; no figures: no matplotlib.
-    dynamo, mpl = _modules_after_run(tmp_path, f"hydra.run.dir={tmp_path / 'a'}", "steps=3", "runs=2",
-                                     "logging.progress=false", "logging.figures=false")
+    dynamo, mpl, tb_writer, absl = _modules_after_run(tmp_path, f"hydra.run.dir={tmp_path / 'a'}", "steps=3", "runs=2",
+                                                      "logging.progress=false", "logging.figures=false")
     assert not dynamo and not mpl
+    assert not tb_writer and not absl  # TensorBoard's events are written with its protobuf modules only
+    assert any((tmp_path / "a" / "tb").iterdir())
 
 
 def test_a_paper_sweep_with_figures_draws_them_all_outside_its_process(tmp_path):
     # The jobs' figures and the report's are drawn in the figure process (kept warm for the report):
     # the sweep's own process never imports matplotlib, and every figure is there.
     sweep = tmp_path / "paper"
-    dynamo, mpl = _modules_after_run(tmp_path, "-m", "experiment=paper", f"hydra.sweep.dir={sweep}", "steps=3",
+    dynamo, mpl, _, _ = _modules_after_run(tmp_path, "-m", "experiment=paper", f"hydra.sweep.dir={sweep}", "steps=3",
                                      "logging.tensorboard=false", *FAST)
     assert not dynamo and not mpl
     for job in range(6):

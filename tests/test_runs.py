@@ -441,9 +441,12 @@ def test_task_histograms_are_the_protos_tensorboard_builds_row_by_row(tmp_path):
 
     from torch_aitl.records import task_histograms
 
+    from torch_aitl.records import TensorBoardLog
+
     writer = SummaryWriter(str(tmp_path))
-    bins = writer.default_bins  # what TensorBoardLog.write_block uses
+    bins = writer.default_bins
     writer.close()
+    assert TensorBoardLog.default_bins == bins  # what TensorBoardLog.write_block uses, without TensorBoard's writer
     gen = np.random.default_rng(0)
     for tasks in (gen.integers(0, 8, (40, 30)), gen.integers(0, 300, (5, 7)), np.full((3, 4), 5),
                   np.array([[-1, 0, 7], [2, 2, 2]]), np.array([[0.5, 1e25, 3.0]])):  # the last: outside the bins
@@ -535,6 +538,44 @@ def test_read_metrics_of_a_file_this_process_wrote_equals_parsing_it(tmp_path):
         f.seek(0)
         f.write(data.replace(b"0.25", b"0.75"))
     assert records.read_metrics(path)["agnostic"]["a"].tolist() == [[0.5, 0.75]]
+
+
+def test_tensorboard_log_writes_the_events_tensorboards_own_writer_writes(tmp_path):
+    """The config, hparams and the purge of a resume: event for event what ``SummaryWriter``'s
+    ``add_text`` and ``add_hparams`` write (which puts the hparams in a second file of the same
+    run directory, begun with its own ``file_version`` event), but for the wall times."""
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto.event_pb2 import Event
+    from torch.utils.tensorboard import SummaryWriter
+
+    from torch_aitl.records import TensorBoardLog
+
+    hparams = {"steps": 3, "teacher.name": "assistive", "env.gamma": 0.9, "flag": True, "none": None}
+    final = {"output_value_gap_mean": 0.25, "loop_seconds": 1.5}
+    ours = TensorBoardLog(str(tmp_path / "ours"), purge_step=4)
+    ours.add_config("a: 1\nb: [2, 3]\n", hparams, final)
+    ours.close()
+    theirs = SummaryWriter(str(tmp_path / "theirs"), purge_step=4)
+    theirs.add_text("config", "```\na: 1\nb: [2, 3]\n\n```", 0)
+    theirs.add_hparams(hparams, {f"hparam/{k}": v for k, v in final.items()}, run_name=".")
+    theirs.close()
+
+    def events(path):
+        out = []
+        for name in sorted(os.listdir(path)):
+            file_events = []
+            for raw in RawEventFileLoader(str(path / name)).Load():  # the records as written
+                event = Event.FromString(raw)
+                event.wall_time = 0.0
+                assert not event.HasField("source_metadata") or event.step == 0  # the first event names its writer
+                event.ClearField("source_metadata")
+                file_events.append(event.SerializeToString())
+            out.append(file_events)
+        return out
+
+    (mine,), (main, hp) = events(tmp_path / "ours"), events(tmp_path / "theirs")
+    assert mine == main + hp[1:] and len(mine) == 9
+    assert os.listdir(tmp_path / "ours")[0].startswith("events.out.tfevents.")
 
 
 def test_a_tensorboard_block_is_framed_with_tensorboards_checksums(tmp_path):

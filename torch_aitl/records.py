@@ -15,14 +15,14 @@ import io
 import os
 import struct
 import time
-from itertools import chain
+from itertools import chain, count
 from typing import Mapping, Sequence
 
 import numpy as np
 import torch
 
-__all__ = ["ID_COLUMNS", "MetricsLog", "TensorBoardLog", "format_header", "format_rows", "read_metrics", "tables_of",
-           "task_histograms", "tensorboard_last_step"]
+__all__ = ["ID_COLUMNS", "MetricsLog", "TensorBoardLog", "EventFile", "format_header", "format_rows", "read_metrics",
+           "tables_of", "task_histograms", "text_summary", "hparams_summaries", "tensorboard_last_step"]
 
 Tensor = torch.Tensor
 ID_COLUMNS = ("teacher", "run", "step", "task")
@@ -322,6 +322,112 @@ def _read_plain(text: str) -> dict[str, dict[str, np.ndarray]] | None:
     return out
 
 
+def _default_bins() -> list[float]:
+    """TensorBoard's histogram bucket edges (``torch.utils.tensorboard.SummaryWriter.default_bins``):
+    ``-1e20 .. -1e-12``, 0, ``1e-12 .. 1e20``, each edge 1.1 times the last."""
+    v, edges = 1e-12, []
+    while v < 1e20:
+        edges.append(v)
+        v *= 1.1
+    return [-e for e in reversed(edges)] + [0] + edges
+
+
+_EVENT_FILES = count()  # the last field of an event file's name: unique in this process
+
+
+class EventFile:
+    """One TensorBoard event file in ``log_dir``, written synchronously (no writer thread).
+
+    Named and begun as TensorBoard's own writer does it (``events.out.tfevents.<time>.<host>.
+    <pid>.<n>``, a ``file_version`` event first); ``purge_step`` adds the events that tell
+    TensorBoard to drop what earlier files logged from that step on (a resume). Records are
+    framed by :func:`frame_records`, a whole block in one write. Only TensorBoard's protobuf
+    modules are imported (``torch.utils.tensorboard`` imports ``absl`` and TensorBoard's
+    summary API: 0.13 s of a 3.5 s run).
+    """
+
+    def __init__(self, log_dir: str, *, purge_step: int | None = None) -> None:
+        import socket
+
+        from tensorboard.compat.proto.event_pb2 import Event, SessionLog, SourceMetadata
+
+        os.makedirs(log_dir, exist_ok=True)
+        name = "events.out.tfevents.%010d.%s.%s.%s" % (time.time(), socket.gethostname(), os.getpid(), next(_EVENT_FILES))
+        self.path = os.path.join(log_dir, name)
+        self._file = open(self.path, "wb")
+        self._event = Event
+        self.write([Event(wall_time=time.time(), file_version="brain.Event:2",
+                          source_metadata=SourceMetadata(writer="torch_aitl.records"))])
+        if purge_step is not None:
+            self.write([Event(step=purge_step, file_version="brain.Event:2"),
+                        Event(step=purge_step, session_log=SessionLog(status=SessionLog.START))])
+        self.flush()
+
+    def write(self, events: Sequence) -> None:
+        """Append ``events`` (``Event`` protos) in one framed write."""
+        self._file.write(frame_records([e.SerializeToString() for e in events]))
+
+    def summaries(self, summaries: Sequence[tuple], wall_time: float | None = None) -> None:
+        """Append ``(Summary, step)`` pairs, each as an event (``step=None``: no step, as TensorBoard's
+        ``add_summary`` without one), stamped ``wall_time`` (default: now)."""
+        now = time.time() if wall_time is None else wall_time
+        self.write([self._event(summary=s, wall_time=now) if step is None else
+                    self._event(summary=s, wall_time=now, step=int(step)) for s, step in summaries])
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+
+def text_summary(tag: str, text: str):
+    """A TensorBoard text-plugin summary of ``text`` (tag ``<tag>/text_summary``, as ``add_text`` writes it)."""
+    from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
+    from tensorboard.compat.proto.tensor_pb2 import TensorProto
+    from tensorboard.compat.proto.tensor_shape_pb2 import TensorShapeProto
+    from tensorboard.plugins.text.plugin_data_pb2 import TextPluginData
+
+    meta = SummaryMetadata(plugin_data=SummaryMetadata.PluginData(
+        plugin_name="text", content=TextPluginData(version=0).SerializeToString()))
+    tensor = TensorProto(dtype="DT_STRING", string_val=[text.encode("utf_8")],
+                         tensor_shape=TensorShapeProto(dim=[TensorShapeProto.Dim(size=1)]))
+    return Summary(value=[Summary.Value(tag=tag + "/text_summary", metadata=meta, tensor=tensor)])
+
+
+def hparams_summaries(hparams: Mapping[str, float | int | str | bool], metrics: Sequence[str]) -> list:
+    """The hparams plugin's three summaries (experiment, session start, session end) for ``hparams``
+    (numbers, bools as numbers, strings) and the metric tags ``metrics``, as ``add_hparams`` writes them."""
+    from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
+    from tensorboard.plugins.hparams.api_pb2 import DataType, Experiment, HParamInfo, MetricInfo, MetricName, Status
+    from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData, SessionEndInfo, SessionStartInfo
+
+    start, infos = SessionStartInfo(), []
+    for k, v in hparams.items():
+        if v is None:
+            continue
+        if isinstance(v, (int, float)):  # bools too, as add_hparams does
+            start.hparams[k].number_value = v
+            kind = "DATA_TYPE_FLOAT64"
+        elif isinstance(v, str):
+            start.hparams[k].string_value = v
+            kind = "DATA_TYPE_STRING"
+        else:
+            raise ValueError(f"hparams[{k!r}]: expected a number, bool or string, got {type(v).__name__}")
+        infos.append(HParamInfo(name=k, type=DataType.Value(kind)))
+    experiment = Experiment(hparam_infos=infos, metric_infos=[MetricInfo(name=MetricName(tag=m)) for m in metrics])
+
+    def summary(tag: str, **content):
+        data = HParamsPluginData(version=0, **content).SerializeToString()
+        meta = SummaryMetadata(plugin_data=SummaryMetadata.PluginData(plugin_name="hparams", content=data))
+        return Summary(value=[Summary.Value(tag=tag, metadata=meta)])
+
+    return [summary("_hparams_/experiment", experiment=experiment),
+            summary("_hparams_/session_start_info", session_start_info=start),
+            summary("_hparams_/session_end_info", session_end_info=SessionEndInfo(status=Status.Value("STATUS_SUCCESS")))]
+
+
 class TensorBoardLog:
     """Means over runs as scalars, the chosen tasks as a histogram, figures and the config.
 
@@ -329,11 +435,11 @@ class TensorBoardLog:
     earlier processes wrote from that step on.
     """
 
-    def __init__(self, log_dir: str, *, purge_step: int | None = None) -> None:
-        from torch.utils.tensorboard import SummaryWriter
+    default_bins = _default_bins()
 
-        self.writer = SummaryWriter(log_dir=log_dir, purge_step=purge_step)
-        self._framed = _pass_framed(self.writer._get_file_writer())
+    def __init__(self, log_dir: str, *, purge_step: int | None = None) -> None:
+        self.log_dir = log_dir
+        self.events = EventFile(log_dir, purge_step=purge_step)
 
     def write_block(self, columns: Sequence[str], steps: np.ndarray, tasks: np.ndarray, values: np.ndarray) -> None:
         """Log a block of rows: ``steps (n,)``, ``tasks (n, R)``, ``values (n, R, C)`` (NaN: not logged).
@@ -345,11 +451,10 @@ class TensorBoardLog:
 
         present = ~np.isnan(values).all(axis=1)  # (n, C): a column this step did not have is not logged
         means, maxes = values.mean(axis=1), values.max(axis=1)  # (n, C)
-        writer = self.writer._get_file_writer()
         tags = [f"metrics/{k}" for k in columns]
         extra = [(j, f"teacher/{k}_max") for j, k in enumerate(columns) if k in ("delta", "beta")]
         later = steps > 0
-        histograms = iter(task_histograms(tasks[later], self.writer.default_bins))
+        histograms = iter(task_histograms(tasks[later], self.default_bins))
         picked = iter(_most_picked(tasks[later]).tolist())
         summaries = []
         for i, step in enumerate(steps.tolist()):
@@ -359,80 +464,30 @@ class TensorBoardLog:
                 vals.append(Summary.Value(tag="curriculum/task", histo=next(histograms)))
                 vals.append(Summary.Value(tag="curriculum/most_picked_task", simple_value=float(next(picked))))
             summaries.append((Summary(value=vals), step))
-        if self._framed is None:
-            for summary, step in summaries:
-                writer.add_summary(summary, step)
-            return
-        from tensorboard.compat.proto.event_pb2 import Event
-
-        # What add_summary writes (an Event with the time and step), as one pre-framed write.
-        events = [Event(summary=summary, wall_time=time.time(), step=int(step)).SerializeToString()
-                  for summary, step in summaries]
-        self._framed.write(_Framed(frame_records(events)))
+        self.events.summaries(summaries)
 
     def add_config(self, text: str, hparams: Mapping[str, float | int | str | bool], final: Mapping[str, float]) -> None:
-        self.writer.add_text("config", "```\n" + text + "\n```", 0)
-        self.writer.add_hparams(dict(hparams), {f"hparam/{k}": float(v) for k, v in final.items()}, run_name=".")
+        """The config as text (step 0), the hparams plugin's session with the ``final`` metrics as
+        scalars ``hparam/<name>`` (no step), in this run's directory."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        metrics = {f"hparam/{k}": float(v) for k, v in final.items()}
+        self.events.summaries([(text_summary("config", "```\n" + text + "\n```"), 0)])
+        self.events.summaries([(s, None) for s in hparams_summaries(dict(hparams), list(metrics))] +
+                              [(Summary(value=[Summary.Value(tag=k, simple_value=v)]), None) for k, v in metrics.items()])
 
     def add_png(self, tag: str, png: bytes, width: int, height: int, step: int) -> None:
         """Log an already encoded PNG (the bytes of the figure file: no second render or encoding)."""
         from tensorboard.compat.proto.summary_pb2 import Summary
 
         image = Summary.Image(height=height, width=width, colorspace=4, encoded_image_string=png)
-        self.writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+        self.events.summaries([(Summary(value=[Summary.Value(tag=tag, image=image)]), step)])
 
     def flush(self) -> None:
-        self.writer.flush()
+        self.events.flush()
 
     def close(self) -> None:
-        self.writer.close()
-
-
-class _Framed(bytes):
-    """TFRecord records already framed (length, CRCs): :func:`_pass_framed`'s writer writes them as they are."""
-
-
-class _PassFramedWriter:
-    """TensorBoard's record writer, which also takes :class:`_Framed` bytes and writes them
-    unchanged, in its own thread and order like every other record."""
-
-    def __init__(self, inner) -> None:
-        self._inner = inner
-
-    def write(self, data: bytes) -> None:
-        if type(data) is _Framed:
-            self._inner._writer.write(bytes(data))
-        else:
-            self._inner.write(data)
-
-    def flush(self) -> None:
-        self._inner.flush()
-
-    def close(self) -> None:
-        self._inner.close()
-
-    @property
-    def closed(self):
-        return self._inner.closed
-
-
-def _pass_framed(file_writer):
-    """Let ``file_writer`` (``torch.utils.tensorboard``'s, over TensorBoard's event file writer)
-    take a block of pre-framed records as one write; returns its queue (``write(_Framed)``), or
-    ``None`` where the writer is not built as expected (then every event is added one by one).
-
-    TensorBoard frames every record with two CRC-32C checksums computed in pure Python, in its
-    writer thread: for a block of 300 steps (~250 kB) that was 0.2 s, a third of a sweep's
-    loop. :func:`frame_records` computes them for a whole block in a few array operations."""
-    aw = getattr(getattr(file_writer, "event_writer", None), "_async_writer", None)
-    worker = getattr(aw, "_worker", None)
-    inner = getattr(aw, "_writer", None)
-    if inner is None or worker is None or getattr(worker, "_record_writer", None) is not inner \
-            or not hasattr(inner, "_writer") or not hasattr(aw, "write"):
-        return None
-    wrapped = _PassFramedWriter(inner)
-    aw._writer = worker._record_writer = wrapped
-    return aw
+        self.events.close()
 
 
 _CRC_POLY = 0x82F63B78  # CRC-32C (Castagnoli), reflected
