@@ -250,7 +250,12 @@ def test_write_fit_outputs(tmp_path):
     summary = json.loads(open(out["summary"]).read())
     assert summary["converged"] is True and set(summary["weights"]) == {"a", "b", "c"}
     assert (tmp_path / "fit.png").stat().st_size > 0
-    assert any((tmp_path / "tensorboard").iterdir())
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    gaps = [(e.step, e.value) for e in acc.Scalars("fit/mu_gap")]
+    assert gaps == [(h["iteration"], pytest.approx(h["mu_gap"], rel=1e-6)) for h in res.history]
     sa = fit_reward(mdp, demos, state_action=True, l2=0.1)
     out = write_fit_outputs(tmp_path / "sa", sa, world, tensorboard=False)
     with np.load(out["reward"]) as f:

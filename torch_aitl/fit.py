@@ -507,18 +507,17 @@ def write_fit_outputs(out_dir: str | os.PathLike, result: FitResult, world: Any 
         json.dump(summary, f, indent=2)
     written["summary"] = path
 
-    if tensorboard:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:  # tensorboard is an optional extra
-            SummaryWriter = None
-        if SummaryWriter is not None:
-            path = os.path.join(out_dir, "tensorboard")
-            with SummaryWriter(log_dir=path) as tb:
-                for row in result.history:
-                    for k in _COLUMNS[1:]:
-                        tb.add_scalar(f"fit/{k}", row[k], row["iteration"])
-            written["tensorboard"] = path
+    if tensorboard:  # one scalar event per column and iteration, as add_scalar writes them
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        from .records import EventFile
+
+        path = os.path.join(out_dir, "tensorboard")
+        events = EventFile(path)
+        events.summaries([(Summary(value=[Summary.Value(tag=f"fit/{k}", simple_value=float(row[k]))]), row["iteration"])
+                          for row in result.history for k in _COLUMNS[1:]])
+        events.close()
+        written["tensorboard"] = path
 
     grid = getattr(world, "grid_shape", None)
     if figure and grid is not None:
