@@ -149,9 +149,10 @@ def test_a_paper_sweep_with_figures_draws_them_all_outside_its_process(tmp_path)
     # The jobs' figures and the report's are drawn in the figure process (kept warm for the report):
     # the sweep's own process never imports matplotlib, and every figure is there.
     sweep = tmp_path / "paper"
-    dynamo, mpl, _, _ = _modules_after_run(tmp_path, "-m", "experiment=paper", f"hydra.sweep.dir={sweep}", "steps=3",
-                                     "logging.tensorboard=false", *FAST)
+    dynamo, mpl, tb_writer, absl = _modules_after_run(tmp_path, "-m", "experiment=paper", f"hydra.sweep.dir={sweep}",
+                                                      "steps=3", *FAST)
     assert not dynamo and not mpl
+    assert not tb_writer and not absl  # nor TensorBoard's writer: events and figures' PNGs framed here
     for job in range(6):
         assert all((sweep / str(job) / name).stat().st_size > 0 for name in ("convergence.png", "curriculum.png"))
     assert all((sweep / "paper" / name).stat().st_size > 0 for name in ("figure2.png", "figure3.png", "table.md"))

@@ -587,7 +587,8 @@ def test_a_tensorboard_block_is_framed_with_tensorboards_checksums(tmp_path):
 
     gen = np.random.default_rng(0)
     chunks = [bytes(gen.integers(0, 256, int(n), dtype=np.uint8)) for n in gen.integers(1, 3000, 50)]
-    chunks += [b"\x00" * 8, b"\xff" * 5000, b"a"]
+    chunks += [b"\x00" * 8, b"\xff" * 5000, b"a", b""]
+    chunks += [bytes(gen.integers(0, 256, int(n), dtype=np.uint8)) for n in (4096, 4097, 8192, 70001, 250000)]  # a PNG
     assert records.masked_crc32c_many(chunks).tolist() == [masked_crc32c(c) for c in chunks]
 
     class Sink:

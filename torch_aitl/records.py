@@ -494,11 +494,19 @@ _CRC_POLY = 0x82F63B78  # CRC-32C (Castagnoli), reflected
 _CRC: dict[str, np.ndarray] = {}
 
 
+def _apply_shift(S: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The register(s) ``v`` (uint32) after the zero bytes whose map ``S (4, 256)`` tabulates:
+    the map is linear over GF(2), so it is the XOR of its values on ``v``'s four bytes."""
+    return S[0][v & 0xFF] ^ S[1][(v >> 8) & 0xFF] ^ S[2][(v >> 16) & 0xFF] ^ S[3][v >> 24]
+
+
 def _crc_tables(length: int) -> tuple[np.ndarray, np.ndarray]:
     """``P (L, 256)``: the CRC register's contribution of byte ``b`` followed by ``k`` bytes
     (``P[k, b]``), and ``Z (L + 1,)``: that of the initial register after ``n`` bytes, for
     ``L >= length``. The register update ``c -> T[(c ^ b) & 255] ^ (c >> 8)`` is linear over
-    GF(2), so a message's CRC is the XOR of its bytes' contributions."""
+    GF(2), so a message's CRC is the XOR of its bytes' contributions. Built by doubling: with
+    ``S_m`` the map of ``m`` zero bytes, rows ``m .. 2m`` are ``S_m`` of rows ``0 .. m`` and
+    ``S_2m = S_m . S_m`` (the maps are kept too: :func:`_crc_long` chains blocks with one)."""
     have = _CRC.get("P")
     if have is not None and len(have) >= length:
         return have, _CRC["Z"]
@@ -506,33 +514,62 @@ def _crc_tables(length: int) -> tuple[np.ndarray, np.ndarray]:
     t = np.arange(256, dtype=np.uint32)
     for _ in range(8):
         t = np.where(t & 1, (t >> 1) ^ np.uint32(_CRC_POLY), t >> 1).astype(np.uint32)
+    basis = (np.arange(256, dtype=np.uint32)[None, :] << (8 * np.arange(4, dtype=np.uint32))[:, None]).astype(np.uint32)
+    S = t[basis & 0xFF] ^ (basis >> 8)  # one zero byte
     P = np.empty((L, 256), dtype=np.uint32)
-    Z = np.empty(L + 1, dtype=np.uint32)
+    Z = np.empty(2 * L, dtype=np.uint32)
     P[0], Z[0] = t, 0xFFFFFFFF
-    for k in range(1, L + 1):  # one zero byte more: c -> T[c & 255] ^ (c >> 8)
-        if k < L:
-            P[k] = t[P[k - 1] & 0xFF] ^ (P[k - 1] >> 8)
-        Z[k] = t[Z[k - 1] & 0xFF] ^ (Z[k - 1] >> 8)
-    _CRC["P"], _CRC["Z"] = P, Z
-    return P, Z
+    shifts, m = {}, 1
+    while m < 2 * L:
+        if m < L:
+            P[m: 2 * m] = _apply_shift(S, P[:m])
+        Z[m: 2 * m] = _apply_shift(S, Z[:m])
+        shifts[m] = S
+        S = _apply_shift(S, S)
+        m *= 2
+    _CRC["P"], _CRC["Z"], _CRC["S"] = P, Z[: L + 1], shifts
+    return P, _CRC["Z"]
+
+
+#: Messages longer than this (a figure's PNG, the config) are cut into blocks of this many bytes, each block's
+#: contribution found as above and the blocks chained (:func:`_crc_long`): the tables stay small.
+_CRC_BLOCK = 1024
+
+
+def _crc_long(message: bytes) -> int:
+    """CRC-32C (unmasked) of a long message: each block's contribution in one pass, then chained,
+    ``acc -> shift(acc) ^ X_j``, starting from the initial register's contribution after the first block."""
+    B, n = _CRC_BLOCK, len(message)
+    m = -(-n // B)
+    first = n - (m - 1) * B  # the first block takes the remainder
+    P, Z = _crc_tables(B)
+    pos = np.arange(n)
+    block_end = np.where(pos < first, first, first + ((pos - first) // B + 1) * B)
+    starts = np.concatenate([[0], first + B * np.arange(m - 1)]).astype(np.int64)
+    X = np.bitwise_xor.reduceat(P[block_end - 1 - pos, np.frombuffer(message, dtype=np.uint8)], starts).tolist()
+    S = _CRC["S"][B].tolist()  # the map of B zero bytes
+    acc = int(Z[first]) ^ X[0]
+    for x in X[1:]:
+        acc = S[0][acc & 255] ^ S[1][acc >> 8 & 255] ^ S[2][acc >> 16 & 255] ^ S[3][acc >> 24] ^ x
+    return acc ^ 0xFFFFFFFF
 
 
 def masked_crc32c_many(chunks: Sequence[bytes]) -> np.ndarray:
     """TensorFlow's masked CRC-32C of every chunk (``(n,)`` uint32), as
     ``tensorboard.compat.tensorflow_stub.pywrap_tensorflow.masked_crc32c`` computes it one by one."""
     n = np.array([len(c) for c in chunks], dtype=np.int64)
-    if len(n) == 0:
-        return np.zeros(0, dtype=np.uint32)
-    if n.min() == 0 or n.max() > 1 << 16:  # not TensorBoard's events: the reference function
-        from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
-
-        return np.array([masked_crc32c(c) for c in chunks], dtype=np.uint32)
-    P, Z = _crc_tables(int(n.max()))
-    data = np.frombuffer(b"".join(chunks), dtype=np.uint8)
-    starts = np.concatenate([[0], np.cumsum(n)[:-1]])
-    ends = np.repeat(starts + n, n)  # each byte's message end
-    from_end = ends - 1 - np.arange(len(data))  # bytes after it in its message
-    crc = np.bitwise_xor.reduceat(P[from_end, data], starts) ^ Z[n] ^ np.uint32(0xFFFFFFFF)
+    crc = np.zeros(len(n), dtype=np.uint32)  # an empty chunk's CRC is 0
+    short = np.flatnonzero((n > 0) & (n <= _CRC_BLOCK))
+    if short.size:
+        lengths = n[short]
+        P, Z = _crc_tables(int(lengths.max()))
+        data = np.frombuffer(b"".join(chunks[i] for i in short.tolist()), dtype=np.uint8)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        ends = np.repeat(starts + lengths, lengths)  # each byte's message end
+        from_end = ends - 1 - np.arange(len(data))  # bytes after it in its message
+        crc[short] = np.bitwise_xor.reduceat(P[from_end, data], starts) ^ Z[lengths] ^ np.uint32(0xFFFFFFFF)
+    for i in np.flatnonzero(n > _CRC_BLOCK).tolist():
+        crc[i] = _crc_long(chunks[i])
     return (((crc >> 15) | (crc << 17)) + np.uint32(0xA282EAD8)).astype(np.uint32)
 
 
