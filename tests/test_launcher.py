@@ -156,3 +156,25 @@ def test_a_paper_sweep_with_figures_draws_them_all_outside_its_process(tmp_path)
     for job in range(6):
         assert all((sweep / str(job) / name).stat().st_size > 0 for name in ("convergence.png", "curriculum.png"))
     assert all((sweep / "paper" / name).stat().st_size > 0 for name in ("figure2.png", "figure3.png", "table.md"))
+
+
+def test_a_tabular_sweep_too_big_to_batch_runs_one_job_at_a_time(tmp_path):
+    """The launcher sizes worlds the config cannot (``env=npz``) by building them: two jobs that
+    alone fit the memory (patched to 1.1 GiB) but together do not run one at a time, not refused."""
+    from test_cli_worlds import write_world
+
+    world = write_world(tmp_path / "M.npz")
+    sweep = tmp_path / "sweep"
+    args = ["-m", "seed=1,2", "env=npz", f"env.path={world}", "teacher=assistive", "steps=3", f"hydra.sweep.dir={sweep}",
+            "logging.figures=false", "logging.tensorboard=false", *FAST]
+    code = ("import runpy, sys; import torch_aitl.runner as r; r.available_memory = lambda: int(1.1 * 2**30)\n"
+            f"sys.argv = ['train.py', *{args!r}]\n"
+            f"runpy.run_path({str(ROOT / 'train.py')!r}, run_name='__main__')\n")
+    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300, env=ENV)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "one batched program" not in res.stderr + res.stdout
+    for job in ("0", "1"):
+        assert (sweep / job / "summary.json").exists()
+    alone = subprocess.run([sys.executable, "-c", code.replace("1.1 * 2**30", "0.5 * 2**30")], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=300, env=ENV)
+    assert alone.returncode == 2 and "GiB available" in alone.stderr  # alone too big: refused, naming runs

@@ -53,12 +53,13 @@ def _fail(code: int, message: str) -> None:
 
 
 def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_process=None,
-             keep_figure_process: bool = False) -> list[dict]:
+             keep_figure_process: bool = False, worlds: dict | None = None) -> list[dict]:
     """Run the jobs as one program (one job: ``train.py``'s run); returns their summaries.
 
     ``figure_process``: the figure process ``train.py`` started before it imported torch
     (:class:`torch_aitl.runner.FigureWorker`), for the program's figures; ``keep_figure_process``:
-    keep it afterwards for the sweep's report (:meth:`~torch_aitl.runner.FigureWorker.take_kept`).
+    keep it afterwards for the sweep's report (:meth:`~torch_aitl.runner.FigureWorker.take_kept`);
+    ``worlds``: the jobs' worlds, if already built (:func:`_fits`).
 
     Exits (``SystemExit``) with 3 if a run directory is held by another process, 2 for a bad
     config, resume or memory estimate, 1 for any other failure, ``128 + N`` when signal ``N``
@@ -95,7 +96,8 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_p
                 for spec in specs:
                     write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
                 summaries = run_many([s.cfg for s in specs], [s.out_dir for s in specs], started=started,
-                                     figure_process=figure_process, keep_figure_process=keep_figure_process)
+                                     figure_process=figure_process, keep_figure_process=keep_figure_process,
+                                     shared=worlds)
         except (ConfigError, ValueError) as err:
             _fail(2, f"error: {err}")
         except Exception:  # noqa: BLE001 - a sweep must stop here, not go on to the next job
@@ -134,13 +136,20 @@ def batch_key(task_cfg: DictConfig) -> str | None:
     return json.dumps(plain, sort_keys=True, default=str)
 
 
-def _fits(cfgs: Sequence[DictConfig]) -> bool:
-    """Whether the batched program's memory estimate fits (jobs that alone fit but together do not run one at a time)."""
-    from .runner import check_memory
+def _fits(cfgs: Sequence[DictConfig], worlds: dict) -> bool:
+    """Whether the batched program's memory estimate fits (jobs that alone fit but together do not
+    run one at a time). Worlds that the config alone cannot size (``env=npz``, ``env=gym``) are
+    built for it, into ``worlds`` (:func:`~torch_aitl.experiment.build_world`'s cache), which the
+    batched program then uses."""
+    from .experiment import build_world
+    from .runner import check_memory, estimate_memory
 
     try:
         check_memory(list(cfgs))
+        if any(estimate_memory(c) is None for c in cfgs):
+            check_memory(list(cfgs), [build_world(c, shared=worlds) for c in cfgs])
     except (ValueError, TypeError, AttributeError):
+        worlds.clear()  # each job builds its own when it runs alone
         return False
     return True
 
@@ -193,7 +202,8 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
     returns: list = [None] * len(sweep_cfgs)
     for group in groups:
         tasks = [task_cfgs[i] for i in group]
-        if len(group) > 1 and not _fits(tasks):
+        worlds: dict = {}
+        if len(group) > 1 and not _fits(tasks, worlds):
             group_runs = [[i] for i in group]
         else:
             group_runs = [group]
@@ -227,7 +237,7 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
             # Exits the sweep with the status of a job that did not finish.
             # The figure process stays, warm, for the sweep's callbacks (the paper report draws there).
             summaries = run_jobs(specs, started=started, figure_process=take_figure_process(),
-                                 keep_figure_process=True)
+                                 keep_figure_process=True, worlds=worlds)
             for i, ret, summary in zip(members, rets, summaries):
                 ret.return_value, ret.status = summary, JobStatus.COMPLETED
                 ret.task_name = JobRuntime.instance().get("name")

@@ -478,7 +478,7 @@ def _prepare(cfgs, out_dirs, overrides) -> tuple:
 
 def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: Sequence[str] = (),
              started: float | None = None, figure_process: subprocess.Popen | None = None,
-             keep_figure_process: bool = False) -> list[dict[str, Any]]:
+             keep_figure_process: bool = False, shared: dict | None = None) -> list[dict[str, Any]]:
     """Run several experiments as ONE batched program, each with its own logs in its own directory.
 
     The experiments share what their configs share (world, target, initial fit:
@@ -489,6 +489,8 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
     resumed alone (``resume=<its dir>``). Only :func:`run` (one config) resumes. ``figure_process``:
     as for :func:`run`. ``keep_figure_process``: once the figures are drawn, keep the (warm) figure
     process for a later :meth:`FigureWorker.take_kept` (a sweep's report) instead of ending it.
+    ``shared``: :func:`~torch_aitl.experiment.build_world`'s cache of worlds already built for these
+    configs (the launcher's memory check), used instead of building them again.
 
     Returns:
         one summary per config, as :func:`run`'s (all interrupted, or all finished).
@@ -509,7 +511,7 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
     worker = FigureWorker(figure_process) if figures else None  # imports matplotlib meanwhile
     done = False
     try:
-        summaries = _run_many(cfgs, out_dirs, state, started, worker)
+        summaries = _run_many(cfgs, out_dirs, state, started, worker, {} if shared is None else shared)
         done = not any(s.get("interrupted") for s in summaries)
         return summaries
     finally:
@@ -520,8 +522,8 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
                 worker.close()
 
 
-def _run_many(cfgs, out_dirs, state, started, worker) -> list[dict[str, Any]]:
-    shared: dict = {}  # build_experiment's sharing (the world first: sized before anything else is built)
+def _run_many(cfgs, out_dirs, state, started, worker, shared: dict) -> list[dict[str, Any]]:
+    # shared: build_experiment's sharing (the world first: sized before anything else is built)
     check_memory(cfgs, [build_world(c, shared=shared) for c in cfgs])
     if state is not None:
         exp = build_experiment(cfgs[0], run_ids=state["run_ids"], shared=shared)
