@@ -66,3 +66,19 @@ def test_quick_solver_benchmark_writes_its_section_once_and_agrees(tmp_path):
     for row in rows:  # every method within 1e-9 of the reference, V and mu
         errs = row.split("|")[6].split(",")
         assert all(float(e) < 1e-9 for e in errs), row
+
+
+def test_pardiso_comparison_builds_the_policy_evaluation_matrix_and_names_its_extra(monkeypatch):
+    import numpy as np
+
+    from benchmarks.pardiso import gridworld_matrix, main
+
+    A = gridworld_matrix(7, gamma=0.9)
+    assert A.shape == (49, 49)
+    np.testing.assert_allclose(A @ np.ones(49), 0.1 * np.ones(49), atol=1e-12)  # I - gamma P, P stochastic
+    dense = A.toarray()
+    off = dense - np.diag(np.diag(dense))
+    assert (off <= 0).all() and (np.diag(dense) > np.abs(off).sum(axis=1)).all()  # an M-matrix
+    monkeypatch.setitem(sys.modules, "pypardiso", None)  # not installed (it is not a dependency)
+    with pytest.raises(SystemExit, match="needs pypardiso"):
+        main(["7"])
