@@ -137,3 +137,11 @@ def test_get_mode_composes_in_the_run_mode_and_the_run_takes_it(hydra_app):
             hydra_app.compose_config("config", ["teacher=assistive,agnostic", "hydra.mode=RUN"], run_mode=RUN)
     finally:
         Hydra.get_mode = before
+
+
+def test_a_hydra_without_get_mode_is_left_as_it_is(monkeypatch):
+    from hydra._internal.hydra import Hydra
+
+    monkeypatch.delattr(Hydra, "get_mode")
+    share_mode_compose(multirun=False)  # nothing to share: no error, nothing installed
+    assert not hasattr(Hydra, "get_mode")

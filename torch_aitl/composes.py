@@ -142,9 +142,13 @@ def share_mode_compose(multirun: bool) -> None:
     override without ``-m``, a missing group option) or the guess of the mode was wrong (a
     config that sets ``hydra.mode``), Hydra's ``get_mode`` answers as before. For this process.
     """
-    from hydra._internal.hydra import Hydra
-    from hydra.types import RunMode
-
+    try:
+        from hydra._internal.hydra import Hydra
+        from hydra.types import RunMode
+    except ImportError:  # not the Hydra this was written against: it composes as it always did
+        return
+    if not callable(getattr(Hydra, "get_mode", None)):
+        return
     original = getattr(Hydra.get_mode, "_aitl_original", Hydra.get_mode)
 
     def get_mode(self, config_name, overrides):
