@@ -82,3 +82,12 @@ def test_pardiso_comparison_builds_the_policy_evaluation_matrix_and_names_its_ex
     monkeypatch.setitem(sys.modules, "pypardiso", None)  # not installed (it is not a dependency)
     with pytest.raises(SystemExit, match="needs pypardiso"):
         main(["7"])
+
+
+def test_auto_threshold_benchmark_times_both_solvers_and_they_agree(capsys):
+    from benchmarks.auto_thresholds import main
+
+    rows = main(["--sides", "4,6", "--repeats", "1"])
+    assert [r[0] for r in rows] == [16, 36] and all(r[1] > 0 and r[2] > 0 for r in rows)
+    assert all(r[3] < 1e-9 for r in rows)  # the two solvers give the same mu
+    assert "| 36 |" in capsys.readouterr().out
