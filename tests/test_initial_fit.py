@@ -49,19 +49,29 @@ def test_gradient_and_hessian_equal_autograd_of_the_log_likelihood(car):
     torch.testing.assert_close(H[0], fisher_matrix(mdp, lam, _start_weights(mdp, starts, w)), rtol=0, atol=1e-11)
 
 
-@pytest.mark.parametrize("tasks", [[0], [0, 1, 2, 3], [0, 1, 2, 3, 4, 5]])
-def test_newton_reaches_the_optimum_that_lbfgs_approaches(car, tasks):
+def _fit_of(car, tasks, fit):
+    """The expert's demonstrations from ``tasks``' start states, ``fit``'s lambda for them, and a
+    function giving the log-likelihood's gradient and Hessian (equal weights) at any lambda."""
     world, tgt = car
     mdp = world.mdp
     starts = world.task_starts(tasks).reshape(-1)
     mu = tgt.mu_expert[starts]
-    lam = batch_mce_irl_newton(mdp, mu, starts)
-    K = len(starts)
-    start_w = _start_weights(mdp, starts, torch.full((K,), 1 / K))
-    _, g, H = _mce_newton_parts(mdp, lam[None], mu.mean(0)[None], start_w)
+    start_w = _start_weights(mdp, starts, torch.full((len(starts),), 1 / len(starts)))
+
+    def parts(lam):
+        _, g, H = _mce_newton_parts(mdp, lam[None], mu.mean(0)[None], start_w)
+        return g, H
+
+    return mdp, starts, mu, fit(mdp, mu, starts), parts
+
+
+@pytest.mark.parametrize("tasks", [[0], [0, 1, 2, 3], [0, 1, 2, 3, 4, 5]])
+def test_newton_reaches_the_optimum_that_lbfgs_approaches(car, tasks):
+    mdp, starts, mu, lam, parts = _fit_of(car, tasks, batch_mce_irl_newton)
+    g, H = parts(lam)
     assert g.abs().max() < 1e-11
     ref = batch_mce_irl_lbfgs(mdp, mu, starts)  # torch.optim, the optimiser this replaces
-    _, g_ref, _ = _mce_newton_parts(mdp, ref[None], mu.mean(0)[None], start_w)
+    g_ref, _ = parts(ref)
     # Same optimum: L-BFGS stops at |g| ~ 1e-9, and the log-likelihood is strongly concave on the
     # identifiable subspace (smallest nonzero curvature c), so its point lies within |g| / c of the
     # maximiser (2x for the curvature's change along the way); in practice ~1e-8 relative.
@@ -100,13 +110,8 @@ def test_pretrain_default_is_newton_and_agrees_with_the_lbfgs_method(car):
 
 @pytest.mark.parametrize("tasks", [[0], [0, 1, 2, 3]])
 def test_damped_newton_reaches_the_same_optimum_as_newton(car, tasks):
-    world, tgt = car
-    mdp = world.mdp
-    starts = world.task_starts(tasks).reshape(-1)
-    mu = tgt.mu_expert[starts]
-    lam = batch_mce_irl_damped(mdp, mu, starts)
-    K = len(starts)
-    _, g, _ = _mce_newton_parts(mdp, lam[None], mu.mean(0)[None], _start_weights(mdp, starts, torch.full((K,), 1 / K)))
+    mdp, starts, mu, lam, parts = _fit_of(car, tasks, batch_mce_irl_damped)
+    g, _ = parts(lam)
     assert g.abs().max() <= 1e-9
     ref = batch_mce_irl_newton(mdp, mu, starts)
     assert (lam - ref).norm() <= 1e-6 * ref.norm()

@@ -68,12 +68,13 @@ class _SharedComposes:
                  validate_sweep_overrides: bool = True) -> DictConfig:
         try:
             parsed = _parse(overrides)
-            values = [o for o in parsed if _sets_a_value_only(self.loader.repository, o)]
+            value_only = [_sets_a_value_only(self.loader.repository, o) for o in parsed]
             if validate_sweep_overrides:  # as the compose validates, over every override
                 self.loader.validate_sweep_overrides_legal(overrides=parsed, run_mode=run_mode, from_shell=from_shell)
         except Exception:  # noqa: BLE001 - let Hydra compose it and raise its own error
             return self._composed(config_name, overrides, run_mode, from_shell, validate_sweep_overrides)
-        groups = [o.input_line for o in parsed if not any(o is v for v in values)]
+        values = [o for o, v in zip(parsed, value_only) if v]
+        groups = [o.input_line for o, v in zip(parsed, value_only) if not v]
         key = (config_name, str(run_mode), tuple(groups))
         base = self.kept.get(key)
         if base is None:

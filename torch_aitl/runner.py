@@ -220,6 +220,14 @@ def available_memory() -> int | None:
         return None
 
 
+#: What :func:`estimate_memory` counts once per process (imports, the world): car worlds, other worlds.
+_FIXED_CAR, _FIXED_TABULAR = 200 << 20, 600 << 20
+
+
+def _is_car(cfg: DictConfig) -> bool:
+    return str((OmegaConf.select(cfg, "env") or {}).get("name", "car")) in ("car", "car_nonlinear")
+
+
 def estimate_memory(cfg: DictConfig, world=None) -> int | None:
     """Bytes a run of ``cfg`` holds at its peak (``None`` where it cannot be sized).
 
@@ -242,7 +250,7 @@ def estimate_memory(cfg: DictConfig, world=None) -> int | None:
     env = OmegaConf.select(cfg, "env") or {}
     R, T = int(cfg.runs), int(cfg.steps)
     M = int(OmegaConf.select(cfg, "teacher.demos_per_start", default=0) or 0)
-    if str(env.get("name", "car")) in ("car", "car_nonlinear"):
+    if _is_car(cfg):
         from .envs.car_world import ACTIONS, FEATURE_NAMES
 
         lanes = env.get("lanes")
@@ -251,7 +259,7 @@ def estimate_memory(cfg: DictConfig, world=None) -> int | None:
         S, A, d, H = K * rows * 2 + 1, len(ACTIONS), len(FEATURE_NAMES), rows + 1
         C = 20
         per_run = T * (2 * H + 1 + d) + 8 * S * (A + d) + 3 * K * (M + 1) * (d + 2 * H) + 3 * (T + 1) * C
-        return 8 * R * per_run + (200 << 20)
+        return 8 * R * per_run + _FIXED_CAR
     if world is None:
         return None
     from . import linsolve
@@ -266,16 +274,10 @@ def estimate_memory(cfg: DictConfig, world=None) -> int | None:
         per_run += 16 * T * (H + 1)
     if teacher == "curriculum":
         per_run += 8 * K * M * H
-    once = (600 << 20) + (3 * POOL_CHUNK_BYTES if M > 0 else 0)
+    once = _FIXED_TABULAR + (3 * POOL_CHUNK_BYTES if M > 0 else 0)
     if mdp.depth is None:  # cycles: the solver keeps one factorisation per run
         once += int(min(linsolve.LU_CACHE_BYTES, min(R, linsolve.LU_CACHE) * 72 * S ** 1.2))
     return R * per_run + once
-
-
-def _fixed_memory(cfg: DictConfig) -> int:
-    """What :func:`estimate_memory` counts once per process for ``cfg``'s world (the rest is per job)."""
-    env = OmegaConf.select(cfg, "env") or {}
-    return (200 << 20) if str(env.get("name", "car")) in ("car", "car_nonlinear") else (600 << 20)
 
 
 def check_memory(cfg: DictConfig | Sequence[DictConfig], worlds: Sequence | None = None) -> None:
@@ -291,7 +293,7 @@ def check_memory(cfg: DictConfig | Sequence[DictConfig], worlds: Sequence | None
     have = available_memory()
     if any(n is None for n in needs) or have is None:
         return
-    need = sum(needs) - sum(_fixed_memory(c) for c in cfgs[1:])
+    need = sum(needs) - sum(_FIXED_CAR if _is_car(c) else _FIXED_TABULAR for c in cfgs[1:])
     if need > have:
         c = cfgs[0]
         jobs = f" in {len(cfgs)} batched jobs" if len(cfgs) > 1 else ""
