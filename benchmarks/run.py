@@ -122,11 +122,9 @@ def memory_bandwidth(nbytes: int, repeats: int) -> float:
 
 
 def _paper_configs(steps: int, runs: int):
-    from hydra import compose, initialize_config_dir
+    from torch_aitl.app.config import compose
 
-    with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base="1.3"):
-        return [compose(config_name="config", overrides=[f"teacher={t}", f"steps={steps}", f"runs={runs}"])
-                for t in ("assistive", "agnostic")]
+    return [compose([f"teacher={t}", f"steps={steps}", f"runs={runs}"]) for t in ("assistive", "agnostic")]
 
 
 def bench_experiment(quick: bool, repeats: int) -> Table:

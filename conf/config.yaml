@@ -20,7 +20,7 @@ hydra:
   job:
     chdir: false
   # Run directories never collide: microseconds and the process id (two runs started in the same
-  # second get two directories), and a resume writes into the run it continues (torch_aitl.rundir).
+  # second get two directories), and a resume writes into the run it continues (torch_aitl.app.rundir).
   run:
     dir: ${aitl_run_dir:${resume},'outputs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}-${aitl_pid:}'}
   sweep:

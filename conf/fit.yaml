@@ -1,4 +1,4 @@
-# python -m torch_aitl.fit env=npz env.path=M.npz demos=D.npz  (docs/own-mdp-cli.md)
+# aitl-fit env=npz env.path=M.npz demos=D.npz  (docs/own-mdp-cli.md)
 # Batch MCE-IRL: fit a reward to demonstrations. This file only selects options; every key, default
 # and allowed value is a dataclass field (torch_aitl/fit.py: FitAppConfig, FitOptions; the env and
 # reward groups of torch_aitl/config.py):

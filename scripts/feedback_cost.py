@@ -20,7 +20,7 @@ import time
 import torch
 import yaml
 
-from torch_aitl.comparison import FRACTIONS, demonstrations_needed
+from torch_aitl.app.comparison import FRACTIONS, demonstrations_needed
 from torch_aitl.experiment import build_experiments, run_batched
 
 

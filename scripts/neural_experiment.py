@@ -22,15 +22,14 @@ import time
 
 import numpy as np
 import torch
-from hydra import compose, initialize_config_dir
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from torch_aitl.app.config import compose  # noqa: E402
 from torch_aitl.config import validate  # noqa: E402
 from torch_aitl.evaluation import policy_value  # noqa: E402
 from torch_aitl.experiment import build_experiment  # noqa: E402
 
-CONF = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "conf")
 # (label, Hydra overrides). agnostic.yaml sets eta_t = eta / sqrt(t) (Theorem 1); the last setting
 # gives the agnostic teacher the assistive teacher's constant step as well.
 SETTINGS = [
@@ -44,8 +43,7 @@ PROBE_TASK = 7  # the carpool lane, where the reward is not linear
 
 
 def run_setting(overrides: list[str]) -> dict:
-    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
-        cfg = compose("config", overrides=["experiment=neural", *overrides])
+    cfg = compose(["experiment=neural", *overrides])
     validate(cfg)
     t0 = time.perf_counter()
     exp = build_experiment(cfg)
@@ -81,7 +79,7 @@ def figures(results: dict, out: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from torch_aitl.plots import _band, curriculum_figure
+    from torch_aitl.app.plots import _band, curriculum_figure
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     for i, (label, h) in enumerate(results.items()):

@@ -9,7 +9,7 @@ non-terminal states where its greedy action is not expert-optimal, and its value
 
     python scripts/scot_car.py [--layouts 0 1 2] [--per-start 1] [--random-sets 10] [--slip 0] [--iters 1000]
 
-(One world at a time, on any world of the env config group: ``python -m torch_aitl.scot``.)
+(One world at a time, on any world of the env config group: ``aitl-scot``.)
 """
 
 from __future__ import annotations

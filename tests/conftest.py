@@ -4,6 +4,9 @@ import pytest
 import torch
 
 from torch_aitl import TabularMDP
+from torch_aitl.app.config import register
+
+register()  # the schemas in Hydra's ConfigStore, for the tests that compose configs as the commands do
 
 # The suite is many small tensor ops: one intra-op thread is faster and immune to oversubscription
 # when other processes share the cores.
@@ -75,7 +78,7 @@ def wait_for_checkpoint(path, step, proc, timeout=240):
     """Block until the checkpoint at ``path`` holds ``step`` or later, while ``proc`` still runs."""
     import time
 
-    from torch_aitl.runner import load_checkpoint
+    from torch_aitl.app.runner import load_checkpoint
 
     deadline = time.time() + timeout
     while time.time() < deadline and proc.poll() is None:

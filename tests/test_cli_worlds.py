@@ -1,4 +1,4 @@
-"""Any MDP from the command line: ``train.py env=npz|gym`` and ``python -m torch_aitl.fit``.
+"""Any MDP from the command line: ``train.py env=npz|gym`` and ``aitl-fit``.
 
 The world is a 3 x 3 grid with slip, written the slow obvious way: every move can be undone, so
 the MDP has cycles and no terminal state (the car world is a DAG). Subprocesses where the
@@ -232,7 +232,7 @@ def test_lambda_star_of_a_state_action_expert_is_the_best_linear_fit(tmp_path):
     assert gap.norm() < 1e-6
 
 
-# ------------------------------------------------------------------------ python -m torch_aitl.fit
+# ------------------------------------------------------------------------ aitl-fit
 
 
 def sampled_demos(path: Path, n: int = 200, horizon: int = 150, scale: float = 2.0) -> Path:
@@ -250,7 +250,7 @@ def test_fit_cli_meets_the_optimality_condition(tmp_path):
     d = sampled_demos(tmp_path / "D.npz")
     out = tmp_path / "out"
     res = run(["env=npz", f"env.path={m}", f"demos={d}", f"hydra.run.dir={out}", "logging.progress=false"], tmp_path,
-              module="torch_aitl.fit")
+              module="torch_aitl.app.fit")
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip().splitlines()[-1] == f"outputs: {out}"
     for f in ("reward.npz", "metrics.csv", "summary.json", "fit.png", "tensorboard"):
@@ -274,7 +274,7 @@ def test_fit_cli_meets_the_optimality_condition(tmp_path):
 def test_fit_cli_bad_input_exits_2_with_one_line(tmp_path):
     m = write_world(tmp_path / "M.npz")
     res = run(["env=npz", f"env.path={m}", "demos=nowhere.npz", f"hydra.run.dir={tmp_path / 'x'}"], tmp_path,
-              module="torch_aitl.fit")
+              module="torch_aitl.app.fit")
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: demos='nowhere.npz' is invalid"), res.stderr
@@ -288,7 +288,7 @@ def test_fit_cli_bad_input_exits_2_with_one_line(tmp_path):
     ({"reward": {"name": "mlp"}, "fit": {"state_action": True}}, "fit.state_action"),
 ])
 def test_fit_config_bad_values_are_named(tmp_path, over, key):
-    from torch_aitl.fit import load_fit_config
+    from torch_aitl.app.fit import load_fit_config
 
     m = str(write_world(tmp_path / "M.npz", weights=False))  # a fit needs no expert
     cfg = {"env": {"name": "npz", "path": m}, **({"demos": "D.npz"} if key != "demos" else {}), **over}
@@ -307,7 +307,7 @@ def test_fit_cli_on_the_car_world(tmp_path):
                                                                 generator=torch.Generator().manual_seed(0)))
     out = tmp_path / "out"
     res = run(["env=car", f"demos={tmp_path / 'D.npz'}", "fit.max_iter=5", f"hydra.run.dir={out}", *QUIET], tmp_path,
-              module="torch_aitl.fit")
+              module="torch_aitl.app.fit")
     assert res.returncode == 0, res.stderr
     with np.load(out / "reward.npz") as f:
         assert f["weights"].shape == (10,) and f["reward"].shape == (world.mdp.num_states,)
@@ -342,7 +342,7 @@ def test_an_interrupted_run_on_a_world_with_cycles_resumes_to_identical_metrics(
 
     from hydra import compose, initialize_config_dir
 
-    from torch_aitl import runner
+    from torch_aitl.app import runner
 
     m = write_world(tmp_path / "M.npz")
     for teacher in (["teacher=assistive"], ["teacher=assistive", "teacher.feedback=rollouts"]):

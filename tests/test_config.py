@@ -43,8 +43,10 @@ def test_a_dict_config_gets_what_the_hydra_option_implies():
 
 
 def test_no_group_yaml_restates_a_default():
-    # Group options live in the ConfigStore only; conf/ holds the defaults list and the presets.
-    assert sorted(p.name for p in (ROOT / "conf").iterdir()) == ["config.yaml", "experiment", "fit.yaml"]
+    # Group options live in the ConfigStore only; conf/ holds the defaults list and the presets
+    # (and the __init__.py that makes it the package torch_aitl.conf).
+    assert sorted(p.name for p in (ROOT / "conf").iterdir() if p.name != "__pycache__") == [
+        "__init__.py", "config.yaml", "experiment", "fit.yaml"]
     assert set(REWARDS) == {"linear", "mlp", "custom"}
 
 

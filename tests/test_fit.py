@@ -17,7 +17,8 @@ import torch
 from torch_aitl.demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
 from torch_aitl.envs.tabular import TabularWorld
 from torch_aitl.evaluation import feature_expectations, occupancy_from, policy_value
-from torch_aitl.fit import check_demonstrations, demo_occupancy, fit_reward, write_fit_outputs
+from torch_aitl.app.fit import write_fit_outputs
+from torch_aitl.fit import check_demonstrations, demo_occupancy, fit_reward
 from torch_aitl.mdp import TabularMDP
 from torch_aitl.planning import soft_value_iteration
 
@@ -264,7 +265,7 @@ def test_write_fit_outputs(tmp_path):
 
 
 def test_frozen_lake_from_files_end_to_end(tmp_path):
-    # What `python -m torch_aitl.fit env=npz env.path=M.npz demos=D.npz` will do: a world and
+    # What `aitl-fit env=npz env.path=M.npz demos=D.npz` will do: a world and
     # demonstrations read from files, a fit, its outputs (with the grid figure). FrozenLake
     # (slippery, cyclic) with one-hot state features: the condition holds per state.
     gymnasium = pytest.importorskip("gymnasium")

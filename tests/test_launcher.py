@@ -15,8 +15,8 @@ import pytest
 from conftest import wait_for_checkpoint
 from hydra import compose, initialize_config_dir
 
-from torch_aitl.launcher import _groups, batch_key
-from torch_aitl.runner import load_checkpoint
+from torch_aitl.app.launcher import _groups, batch_key
+from torch_aitl.app.runner import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
@@ -145,14 +145,12 @@ def test_the_default_run_imports_neither_dynamo_nor_matplotlib_without_figures(t
     assert any((tmp_path / "a" / "tb").iterdir())
 
 
-def test_a_paper_sweep_with_figures_draws_them_all_outside_its_process(tmp_path):
-    # The jobs' figures and the report's are drawn in the figure process (kept warm for the report):
-    # the sweep's own process never imports matplotlib, and every figure is there.
+def test_a_paper_sweep_with_figures_draws_them_all(tmp_path):
+    # Every job's figures and the report's are there, and the batched jobs never compile anything.
     sweep = tmp_path / "paper"
-    dynamo, mpl, tb_writer, absl = _modules_after_run(tmp_path, "-m", "experiment=paper", f"hydra.sweep.dir={sweep}",
-                                                      "steps=3", *FAST)
-    assert not dynamo and not mpl
-    assert not tb_writer and not absl  # nor TensorBoard's writer: events and figures' PNGs framed here
+    dynamo, mpl, _, _ = _modules_after_run(tmp_path, "-m", "experiment=paper", f"hydra.sweep.dir={sweep}",
+                                           "steps=3", *FAST)
+    assert not dynamo and mpl
     for job in range(6):
         assert all((sweep / str(job) / name).stat().st_size > 0 for name in ("convergence.png", "curriculum.png"))
     assert all((sweep / "paper" / name).stat().st_size > 0 for name in ("figure2.png", "figure3.png", "table.md"))
@@ -167,7 +165,7 @@ def test_a_tabular_sweep_too_big_to_batch_runs_one_job_at_a_time(tmp_path):
     sweep = tmp_path / "sweep"
     args = ["-m", "seed=1,2", "env=npz", f"env.path={world}", "teacher=assistive", "steps=3", f"hydra.sweep.dir={sweep}",
             "logging.figures=false", "logging.tensorboard=false", *FAST]
-    code = ("import runpy, sys; import torch_aitl.runner as r; r.available_memory = lambda: int(1.1 * 2**30)\n"
+    code = ("import runpy, sys; import torch_aitl.app.runner as r; r.available_memory = lambda: int(1.1 * 2**30)\n"
             f"sys.argv = ['train.py', *{args!r}]\n"
             f"runpy.run_path({str(ROOT / 'train.py')!r}, run_name='__main__')\n")
     res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300, env=ENV)

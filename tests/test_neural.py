@@ -339,8 +339,8 @@ def test_hydra_composes_reward_mlp_teacher_assistive_and_a_short_run_logs_to_ten
     from hydra import compose, initialize_config_dir
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from torch_aitl.records import read_metrics
-    from torch_aitl.runner import run
+    from torch_aitl.app.records import read_metrics
+    from torch_aitl.app.runner import run
 
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
         cfg = compose("config", overrides=["reward=mlp", "teacher=assistive", "env=car_nonlinear", "steps=3", "runs=2",

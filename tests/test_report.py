@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from torch_aitl.report import UnfinishedJobs, curriculum_shares, demonstrations_needed, main, paper_report
+from torch_aitl.app.report import UnfinishedJobs, curriculum_shares, demonstrations_needed, main, paper_report
 
 
 def test_demonstrations_needed_uses_the_mean_over_runs():

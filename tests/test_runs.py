@@ -17,10 +17,10 @@ import pytest
 from conftest import wait_for_checkpoint
 from hydra import compose, initialize_config_dir
 
-from torch_aitl import runner
-from torch_aitl.records import read_metrics, tensorboard_last_step
-from torch_aitl.rundir import RunDirLocked, lock_run_dir
-from torch_aitl.runner import check_memory, load_checkpoint, resume_conflicts, run
+from torch_aitl.app import runner
+from torch_aitl.app.records import read_metrics, tensorboard_last_step
+from torch_aitl.app.rundir import RunDirLocked, lock_run_dir
+from torch_aitl.app.runner import check_memory, load_checkpoint, resume_conflicts, run
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
@@ -88,7 +88,7 @@ def test_two_train_processes_on_one_directory_and_an_interrupt(tmp_path):
 def test_the_default_run_directory_has_microseconds_and_the_pid():
     from hydra.core.utils import setup_globals
 
-    from torch_aitl.rundir import register_resolvers
+    from torch_aitl.app.rundir import register_resolvers
 
     setup_globals()  # Hydra's `now` resolver
     register_resolvers()
@@ -320,7 +320,7 @@ def test_memory_estimate_refuses_naming_runs(monkeypatch):
 def test_memory_estimate_bounds_the_measured_peak():
     """The estimate is an upper bound on the real peak (RSS) and not a wild one."""
     code = ("import resource, sys; from hydra import compose, initialize_config_dir; from torch_aitl.experiment import "
-            "build_experiment; from torch_aitl.runner import estimate_memory\n"
+            "build_experiment; from torch_aitl.app.runner import estimate_memory\n"
             f"with initialize_config_dir(config_dir={str(ROOT / 'conf')!r}, version_base='1.3'):\n"
             "    cfg = compose('config', overrides=sys.argv[1:])\n"
             "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
@@ -373,7 +373,7 @@ def test_tabular_memory_estimate_bounds_the_measured_peak(tmp_path):
     """On a gridworld with cycles the estimate bounds the peak RSS of a whole train.py run, and not wildly."""
     path = _grid_npz(tmp_path / "g.npz", n=20)
     code = ("import sys; from hydra import compose, initialize_config_dir; from torch_aitl.experiment import "
-            "build_world; from torch_aitl.runner import estimate_memory\n"
+            "build_world; from torch_aitl.app.runner import estimate_memory\n"
             f"with initialize_config_dir(config_dir={str(ROOT / 'conf')!r}, version_base='1.3'):\n"
             "    cfg = compose('config', overrides=sys.argv[1:])\n"
             "print(estimate_memory(cfg, build_world(cfg)))")
@@ -439,9 +439,9 @@ def test_task_histograms_are_the_protos_tensorboard_builds_row_by_row(tmp_path):
     from torch.utils.tensorboard import SummaryWriter
     from torch.utils.tensorboard.summary import make_histogram
 
-    from torch_aitl.records import task_histograms
+    from torch_aitl.app.records import task_histograms
 
-    from torch_aitl.records import TensorBoardLog
+    from torch_aitl.app.records import TensorBoardLog
 
     writer = SummaryWriter(str(tmp_path))
     bins = writer.default_bins
@@ -458,7 +458,7 @@ def test_task_histograms_are_the_protos_tensorboard_builds_row_by_row(tmp_path):
 def test_read_metrics_reads_plain_files_as_the_csv_reader_does(tmp_path, partial_and_full):
     import numpy as np
 
-    from torch_aitl import records
+    from torch_aitl.app import records
 
     _, full = partial_and_full
     text = (full / "metrics.csv").read_bytes().decode()
@@ -499,7 +499,7 @@ def test_read_metrics_of_a_file_this_process_wrote_equals_parsing_it(tmp_path):
     import numpy as np
     import torch
 
-    from torch_aitl import records
+    from torch_aitl.app import records
 
     path = str(tmp_path / "metrics.csv")
     R = 5
@@ -548,7 +548,7 @@ def test_tensorboard_log_writes_the_events_tensorboards_own_writer_writes(tmp_pa
     from tensorboard.compat.proto.event_pb2 import Event
     from torch.utils.tensorboard import SummaryWriter
 
-    from torch_aitl.records import TensorBoardLog
+    from torch_aitl.app.records import TensorBoardLog
 
     hparams = {"steps": 3, "teacher.name": "assistive", "env.gamma": 0.9, "flag": True, "none": None}
     final = {"output_value_gap_mean": 0.25, "loop_seconds": 1.5}
@@ -583,7 +583,7 @@ def test_a_tensorboard_block_is_framed_with_tensorboards_checksums(tmp_path):
     from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
     from tensorboard.summary.writer.record_writer import RecordWriter
 
-    from torch_aitl import records
+    from torch_aitl.app import records
 
     gen = np.random.default_rng(0)
     chunks = [bytes(gen.integers(0, 256, int(n), dtype=np.uint8)) for n in gen.integers(1, 3000, 50)]

@@ -491,7 +491,7 @@ def test_command_line_writes_its_table_and_refuses_bad_values(tmp_path):
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {**os.environ, "PYTHONPATH": root}
-    base = [sys.executable, "-m", "torch_aitl.scot", f"hydra.run.dir={tmp_path}"]
+    base = [sys.executable, "-m", "torch_aitl.app.scot", f"hydra.run.dir={tmp_path}"]
     ok = subprocess.run(base + ["env.rows=3", "random_sets=1", "learner_iters=10"], env=env, capture_output=True,
                         text=True, timeout=300)
     assert ok.returncode == 0, ok.stderr

@@ -1,4 +1,4 @@
-"""The teachers' comparison (torch_aitl/comparison.py): the needed-demonstrations rule against a slow loop, a
+"""The teachers' comparison (torch_aitl/app/comparison.py): the needed-demonstrations rule against a slow loop, a
 report from a sweep directory read back the slow way, refusal of unfinished jobs, the sweep's presets."""
 
 import csv
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from torch_aitl.comparison import FRACTIONS, collect_jobs, comparison_report, label
-from torch_aitl.report import demonstrations_needed
+from torch_aitl.app.comparison import FRACTIONS, collect_jobs, comparison_report, label
+from torch_aitl.app.report import demonstrations_needed
 from torch_aitl.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,11 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
 from torch_aitl.config import ConfigError, validate
 from torch_aitl.experiment import build_experiment
-from torch_aitl.runner import load_checkpoint
+from torch_aitl.app.runner import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # small tensors: one thread, robust to shared cores
@@ -163,7 +162,7 @@ def test_checkpoints_load_without_pickle_and_refuse_code(tmp_path):
         load_checkpoint(str(tmp_path / "missing.pt"))
 
 
-# ---------------------------------------------------------------------------- the figure process
+# ---------------------------------------------------------------------------- the figures
 
 
 def _figure_requests(tmp_path):
@@ -178,125 +177,15 @@ def _figure_requests(tmp_path):
              "path": str(tmp_path / "curriculum.png")}]
 
 
-def test_the_figure_process_draws_the_bytes_drawn_in_process(tmp_path):
-    from torch_aitl.plots import draw
-    from torch_aitl.runner import FigureWorker
+def test_draw_writes_pngs_of_the_size_it_reports_and_refuses_an_unknown_kind(tmp_path):
+    import struct
 
-    (tmp_path / "here").mkdir()
-    (tmp_path / "there").mkdir()
-    here = _figure_requests(tmp_path / "here")
-    sizes_here = [draw(r) for r in here]
-    worker = FigureWorker()
-    assert worker.proc is not None
-    there = _figure_requests(tmp_path / "there")
-    worker.submit(there)
-    assert worker.result() == sizes_here
-    for a, b in zip(here, there):
-        assert Path(a["path"]).read_bytes() == Path(b["path"]).read_bytes()
-    # The process stays for another round (a sweep's report), in which it reuses its figures.
-    (tmp_path / "again").mkdir()
-    again = _figure_requests(tmp_path / "again")
-    worker.submit(again)
-    assert worker.result() == sizes_here and worker.proc is not None
-    for a, b in zip(here, again):
-        assert Path(a["path"]).read_bytes() == Path(b["path"]).read_bytes()
-    worker.close()
-    assert worker.proc is None
+    from torch_aitl.app.plots import draw
 
-
-def test_a_reused_figure_draws_the_bytes_of_a_fresh_one(tmp_path):
-    # plots.draw reuses the last figure of the same layout (axes, ticks, titles kept, data replaced):
-    # figures of other data, other series, an empty panel and other sizes, in a row, each equal to
-    # the same figure drawn first in a fresh process.
-    import numpy as np
-
-    from torch_aitl import plots
-
-    gen = np.random.default_rng(1)
-
-    def table(T, scale, cols):
-        return {c: scale * np.exp(-np.arange(T + 1)[:, None] / (5 + 10 * gen.random((1, 4)))) + 1e-4 for c in cols}
-
-    full = ("lambda_dist", "mu_dist_T4", "mu_dist_T7", "mu_gap_grass", "mu_gap_HOV")
-    requests = [
-        {"kind": "convergence", "tables": {"assistive": table(30, 3.0, full)}, "mu_tasks": (4, 7), "features": ("grass", "HOV")},
-        {"kind": "convergence", "tables": {"agnostic": table(30, 100.0, full), "assistive": table(30, 1e-3, full)},
-         "mu_tasks": (4, 7), "features": ("grass", "HOV")},
-        {"kind": "convergence", "tables": {"x": table(12, 0.5, ("lambda_dist", "mu_dist_T4"))}, "mu_tasks": (4,),
-         "features": ()},  # panel (c) empty, no legend there
-        {"kind": "convergence", "tables": {"y": {**table(12, 0.5, full), "mu_gap_HOV": np.full((13, 4), np.nan),
-                                                 "mu_gap_grass": np.full((13, 4), np.nan)}},
-         "mu_tasks": (4, 7), "features": ("grass", "HOV")},  # panel (c) all NaN
-        {"kind": "convergence", "tables": {"assistive": table(30, 2.0, full)}, "mu_tasks": (4, 7), "features": ("grass", "HOV")},
-        {"kind": "curriculum", "task_tables": {"a": gen.integers(0, 8, (31, 4))}, "num_tasks": 8},
-        {"kind": "curriculum", "task_tables": {"b": gen.integers(0, 3, (31, 4))}, "num_tasks": 8},
-        {"kind": "curriculum", "task_tables": {"c": gen.integers(0, 8, (31, 4)), "d": gen.integers(0, 8, (31, 4))},
-         "num_tasks": 8},
-        {"kind": "curriculum", "task_tables": {"e": gen.integers(0, 8, (11, 4))}, "num_tasks": 8},
-    ]
-    for k, r in enumerate(requests):
-        r["path"] = str(tmp_path / f"reused{k}.png")
-    plots.warm_up()
-    reused = [plots.draw(r) for r in requests]
-    for k, r in enumerate(requests):
-        plots._KEPT.clear()  # nothing to reuse: a fresh figure
-        assert plots.draw({**r, "path": str(tmp_path / f"fresh{k}.png")}) == reused[k]
-        assert (tmp_path / f"fresh{k}.png").read_bytes() == (tmp_path / f"reused{k}.png").read_bytes(), k
-
-
-def test_figures_drawn_after_the_warm_up_and_on_two_processes_are_the_bytes_drawn_in_process(tmp_path):
-    # The figure process's own path (plots.py run by file path): warm_up() while the run teaches,
-    # then draw_all() on two processes (a forked copy draws a share); sizes in request order.
-    import pickle
-
-    from torch_aitl.plots import draw
-
-    (tmp_path / "here").mkdir()
-    (tmp_path / "there").mkdir()
-    here = _figure_requests(tmp_path / "here") * 2  # four figures: two each
-    for k, r in enumerate(here):
-        r["path"] = r["path"].replace(".png", f"{k}.png")
-    sizes_here = [draw(r) for r in here]
-    there = [{**r, "path": r["path"].replace("/here/", "/there/")} for r in here]
-    (tmp_path / "requests.pkl").write_bytes(pickle.dumps(there))
-    plots = ROOT / "torch_aitl" / "plots.py"
-    code = (f"import pickle, runpy; m = runpy.run_path({str(plots)!r}); m['warm_up'](); "
-            f"print(m['draw_all'](pickle.load(open({str(tmp_path / 'requests.pkl')!r}, 'rb')), 2))")
-    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.strip() == str(sizes_here)
-    for a, b in zip(here, there):
-        assert Path(a["path"]).read_bytes() == Path(b["path"]).read_bytes(), a["path"]
-
-
-def test_train_py_starts_the_figure_process_the_runner_adopts(tmp_path):
-    import runpy
-
-    from torch_aitl.runner import FigureWorker
-
-    train = runpy.run_path(str(ROOT / "train.py"), run_name="not_main")  # defines, starts nothing
-    assert train["take_figure_process"]() is None
-    assert train["_figure_command"]() == FigureWorker.command()
-    early = subprocess.Popen(FigureWorker.command(), stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-    worker = FigureWorker(early)
-    assert worker.proc is early  # adopted: no second process
-    requests = _figure_requests(tmp_path)
-    worker.submit(requests)
-    assert len(worker.result()) == 2 and all(Path(r["path"]).stat().st_size > 0 for r in requests)
-    other = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE,
-                             stdout=subprocess.PIPE)
-    worker = FigureWorker(other)  # not the figure command: let go, and a process of its own started
-    assert worker.proc is not other and other.wait(timeout=60) == 0
-    worker.close()
-
-
-def test_a_dead_figure_process_falls_back_to_drawing_in_process(tmp_path):
-    from torch_aitl.runner import FigureWorker
-
-    worker = FigureWorker()
-    worker.proc.kill()
-    worker.proc.wait()
-    requests = _figure_requests(tmp_path)
-    worker.submit(requests)
-    sizes = worker.result()
-    assert len(sizes) == 2 and all(Path(r["path"]).stat().st_size > 0 for r in requests)
+    for r in _figure_requests(tmp_path):
+        width, height = draw(r)
+        head = Path(r["path"]).read_bytes()[:24]
+        assert head[:8] == b"\x89PNG\r\n\x1a\n"
+        assert struct.unpack(">II", head[16:24]) == (width, height)  # the IHDR chunk: what TensorBoard is told
+    with pytest.raises(ValueError, match="figure kind"):
+        draw({"kind": "histogram", "path": str(tmp_path / "x.png")})

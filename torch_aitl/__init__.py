@@ -92,7 +92,7 @@ _LAZY = {"FitResult": "fit", "fit_reward": "fit", "write_fit_outputs": "fit"}
 
 
 def __getattr__(name: str):
-    # torch_aitl.fit is also a program (python -m torch_aitl.fit): importing it with the package
+    # torch_aitl.fit is also a program (aitl-fit): importing it with the package
     # would make runpy warn that the module was imported before it ran.
     if name in _LAZY:
         import importlib

@@ -29,8 +29,8 @@ __all__ = [
     "LinearRewardConfig", "NeuralRewardConfig", "FitConfig", "ExpertConfig", "MetricsConfig", "LoggingConfig",
     "ENVS", "TEACHERS", "REWARDS", "SCHEDULES", "FEEDBACKS", "CURRICULUM_VARIANTS", "CURRICULUM_AGGREGATES",
     "EXPERTS", "OPTIMIZERS", "FIT_OPTIMIZERS", "INIT_METHODS",
-    "DTYPES", "TEACHER_PRESETS", "ScotConfig", "load_config", "load_scot_config", "validate", "register",
-    "register_env",
+    "DTYPES", "TEACHER_PRESETS", "ScotConfig", "load_config", "load_scot_config", "validate", "register_env",
+    "group_defaults",
 ]
 
 SCHEDULES = ("constant", "inv_sqrt", "inv_t")
@@ -407,7 +407,7 @@ def scot_starts(key, v):
 
 @dataclass
 class ScotConfig:
-    """``python -m torch_aitl.scot``: SCOT (Brown and Niekum, AAAI 2019) on a world of the ``env`` group,
+    """``aitl-scot``: SCOT (Brown and Niekum, AAAI 2019) on a world of the ``env`` group,
     and the batch MCE-IRL learner fitted on its set against random sets of the same size."""
 
     env: EnvConfig = field(default_factory=CarEnvConfig)
@@ -584,48 +584,19 @@ TEACHER_PRESETS: dict[str, tuple[str, dict]] = {"assistive_rollouts": ("assistiv
 
 
 def register_env(schema: type[EnvConfig]) -> None:
-    """Add a world's config schema (``env=<its name>``); call before Hydra composes."""
-    name = schema().name
-    ENVS[name] = schema
-    _store("env", name)
+    """Add a world's config schema (``env=<its name>``); the command lines offer every schema
+    registered when they start (:func:`torch_aitl.app.config.register`)."""
+    ENVS[schema().name] = schema
 
 
 # -------------------------------------------------------------------------------------- loading
 
 
-def _defaults(group: str, name: str) -> dict:
+def group_defaults(group: str, name: str) -> dict:
+    """The defaults of option ``name`` of config group ``group`` (its schema's, with :data:`OPTION_DEFAULTS`)."""
     node = asdict(GROUPS[group][name]())
     node.update(OPTION_DEFAULTS.get((group, name), {}))
     return node
-
-
-def _store(group: str, name: str) -> None:
-    from hydra.core.config_store import ConfigStore
-
-    cs = ConfigStore.instance()
-    implied = IMPLIED.get((group, name))
-    if implied is None:
-        cs.store(group=group, name=name, node=_defaults(group, name))
-    else:  # a global option: the group's node and what it implies
-        cs.store(group=group, name=name, node={group: _defaults(group, name), **implied}, package="_global_")
-
-
-def register() -> None:
-    """Store every schema's defaults in Hydra's ConfigStore (``base_config`` and each group option)."""
-    from hydra.core.config_store import ConfigStore
-
-    top = asdict(Config())
-    for g in GROUPS:
-        top.pop(g)
-    ConfigStore.instance().store(name="base_config", node=top)
-    scot = asdict(ScotConfig())
-    scot.pop("env")
-    ConfigStore.instance().store(name="scot_config", node={"defaults": [{"env": "car"}, "_self_"], **scot})
-    for group, options in GROUPS.items():
-        for name in options:
-            _store(group, name)
-    for preset, (name, values) in TEACHER_PRESETS.items():
-        ConfigStore.instance().store(group="teacher", name=preset, node={**_defaults("teacher", name), **values})
 
 
 def _plain(cfg: Any) -> Any:
@@ -801,5 +772,4 @@ def validate(cfg: Any) -> Config | None:
     return load_config(raw)
 
 
-register()
 from .envs import tabular_config  # noqa: E402,F401  (registers env=npz and env=gym; it imports this module)

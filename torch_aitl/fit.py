@@ -30,47 +30,32 @@ Demonstrations should be long enough that what a truncated trajectory leaves out
 ``gamma^H / (1 - gamma)`` per unit of feature, is below the accuracy wanted: the model's
 feature expectations are infinite-horizon.
 
-:func:`write_fit_outputs` writes a fit's ``reward.npz``, ``metrics.csv``, ``summary.json``,
-TensorBoard scalars and, on a grid world, a figure of the learned reward and greedy policy.
-
-``python -m torch_aitl.fit env=npz env.path=M.npz demos=D.npz`` (:func:`main`) is all of it from
-the command line: ``conf/fit.yaml`` selects the ``env`` and ``reward`` groups of
-:mod:`torch_aitl.config`, :class:`FitAppConfig` holds the rest (:class:`FitOptions`, the ``fit``
-section, is also where :func:`fit_reward`'s defaults live). docs/own-mdp-cli.md has every key.
+:class:`FitOptions` holds :func:`fit_reward`'s defaults (it is also the ``fit`` section of the
+command line, ``aitl-fit``: :mod:`torch_aitl.app.fit`, which writes a fit's outputs;
+docs/own-mdp-cli.md has every key).
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import os
 import time
 import warnings
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
-from .config import (
-    DTYPES, ConfigError, NeuralRewardConfig, _build, _check_device, _fail, _group, _mapping_of, boolean, integer, number, one_of,
-    opt, optional, string,
-)
+from .config import NeuralRewardConfig, boolean, integer, number, one_of, opt, optional, string
 from .demonstrations import Demonstrations
-from .envs.tabular_config import NpzEnvConfig, required
 from .evaluation import occupancy_from
 from .learners import LBFGS_OPTIONS
 from .likelihood import causal_log_likelihood
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration
 
-__all__ = [
-    "OPTIMIZERS", "DIVERGED", "FitOptions", "FitLoggingConfig", "FitAppConfig", "FitResult", "check_demonstrations",
-    "demo_occupancy", "fit_reward", "load_fit_config", "run_fit", "write_fit_outputs", "main",
-]
+__all__ = ["OPTIMIZERS", "DIVERGED", "HISTORY_COLUMNS", "FitOptions", "FitResult", "check_demonstrations", "demo_occupancy", "fit_reward"]
 
 OPTIMIZERS = ("lbfgs", "adam")
 
@@ -90,33 +75,11 @@ class FitOptions:
     lr: float = opt(0.05, number(0, lo_open=True, what="a positive finite step size"), "Adam's step size")
 
 
-@dataclass
-class FitLoggingConfig:
-    tensorboard: bool = opt(True, boolean, "TensorBoard scalars in tensorboard/")
-    figures: bool = opt(True, boolean, "fit.png on grid worlds")
-    progress: bool = opt(True, boolean, "tqdm progress bar")
-
-
-@dataclass
-class FitAppConfig:
-    """``python -m torch_aitl.fit``: the world (group ``env``), the reward (group ``reward``: ``linear``,
-    or ``mlp`` / ``custom``, whose ``model`` and ``init_seed`` are used), the demonstrations, the fit."""
-
-    env: Any = None  # an EnvConfig, chosen by name (torch_aitl.config.ENVS)
-    reward: Any = None  # a RewardConfig (torch_aitl.config.REWARDS)
-    demos: str = opt("???", required("the demonstrations' .npz, as save_demonstrations writes it (demos=D.npz)"),
-                     "states (N, H+1), actions (N, H), lengths (N,) (mandatory)")
-    fit: FitOptions = field(default_factory=FitOptions)
-    logging: FitLoggingConfig = field(default_factory=FitLoggingConfig)
-    device: str = opt("cpu", string, "cpu | cuda[:N]")
-    dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
-    threads: int = opt(1, integer(1, what="torch intra-op threads"), "torch intra-op threads")
-
-
 _MLP = {"_target_": "torch_aitl.rewards.MLPReward"}
 #: Parameter norm at which a fit is taken to diverge (the optimum lies at infinity) and stops.
 DIVERGED = 1e6
-_COLUMNS = ("iteration", "objective", "log_likelihood", "mu_gap", "grad_norm")
+#: The columns of :attr:`FitResult.history`, in order.
+HISTORY_COLUMNS = ("iteration", "objective", "log_likelihood", "mu_gap", "grad_norm")
 
 
 @dataclass
@@ -452,238 +415,3 @@ def fit_reward(
         state_action=param.state_action, mu_demo=mu_demo, mu_fit=mu_fit, history=history, converged=converged,
         iterations=iterations, options=options, seconds=time.perf_counter() - start,
     )
-
-
-# -------------------------------------------------------------------------------- outputs
-
-
-def write_fit_outputs(out_dir: str | os.PathLike, result: FitResult, world: Any = None, *,
-                      tensorboard: bool = True, figure: bool = True) -> dict[str, str]:
-    """Write a fit's files into ``out_dir`` (created if needed); returns ``{kind: path}`` of what was written.
-
-    * ``reward.npz``: ``reward`` ``(S,)`` or ``(S, A)`` always, ``weights`` ``(d,)`` for a linear
-      reward, ``policy`` ``(S, A)``;
-    * ``metrics.csv``: ``iteration, objective, log_likelihood, mu_gap, grad_norm``, one row per iteration;
-    * ``summary.json``: the settings, the final row, convergence, sizes and (with a ``world``
-      whose feature names match the weights) the weights by feature name;
-    * ``tensorboard/``: the same scalars (skipped when ``tensorboard`` is False or not installed);
-    * ``fit.png``: the learned reward (``max_a r(s, a)`` for a state-action reward) over the
-      grid with the greedy action of every non-terminal cell, when ``world.grid_shape`` is set
-      and ``figure`` is True (matplotlib, imported only then).
-    """
-    os.makedirs(out_dir, exist_ok=True)
-    written: dict[str, str] = {}
-    arrays = {"reward": result.reward.cpu().numpy(), "policy": result.policy.cpu().numpy()}
-    if result.weights is not None:
-        arrays["weights"] = result.weights.cpu().numpy()
-    path = os.path.join(out_dir, "reward.npz")
-    np.savez(path, **arrays)
-    written["reward"] = path
-
-    path = os.path.join(out_dir, "metrics.csv")
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=_COLUMNS)
-        writer.writeheader()
-        for row in result.history:
-            writer.writerow({k: row[k] for k in _COLUMNS})
-    written["metrics"] = path
-
-    mdp = getattr(world, "mdp", None)
-    summary: dict[str, Any] = {
-        "converged": result.converged, "iterations": result.iterations, "seconds": result.seconds,
-        "final": {k: result.final[k] for k in _COLUMNS[1:]}, "options": result.options,
-        "state_action": result.state_action, "reward_shape": list(result.reward.shape),
-        "mu_demo": result.mu_demo.tolist() if result.mu_demo.numel() <= 64 else None,
-    }
-    if world is not None:
-        summary["world"] = getattr(world, "name", type(world).__name__)
-        names = getattr(world, "feature_names", None)
-        if result.weights is not None and names is not None and len(names) == result.weights.numel():
-            summary["weights"] = dict(zip(names, result.weights.tolist()))
-    if mdp is not None:
-        summary.update(states=mdp.num_states, actions=mdp.num_actions, features=mdp.num_features, gamma=mdp.gamma)
-    path = os.path.join(out_dir, "summary.json")
-    with open(path, "w") as f:
-        json.dump(summary, f, indent=2)
-    written["summary"] = path
-
-    if tensorboard:  # one scalar event per column and iteration, as add_scalar writes them
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
-        from .records import EventFile
-
-        path = os.path.join(out_dir, "tensorboard")
-        events = EventFile(path)
-        events.summaries([(Summary(value=[Summary.Value(tag=f"fit/{k}", simple_value=float(row[k]))]), row["iteration"])
-                          for row in result.history for k in _COLUMNS[1:]])
-        events.close()
-        written["tensorboard"] = path
-
-    grid = getattr(world, "grid_shape", None)
-    if figure and grid is not None:
-        written["figure"] = _draw_grid(os.path.join(out_dir, "fit.png"), result, world)
-    return written
-
-
-def _draw_grid(path: str, result: FitResult, world: Any) -> str:
-    """The learned reward as a heat map over the grid, greedy actions as arrows."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows, cols = world.grid_shape
-    n = rows * cols
-    r = result.reward.amax(-1) if result.state_action else result.reward
-    heat = r[:n].cpu().numpy().reshape(rows, cols)
-    best = result.policy[:n].argmax(-1).cpu().numpy()
-    terminal = world.mdp.terminal[:n].cpu().numpy()
-    names = getattr(world, "action_names", None)
-    fig, ax = plt.subplots(figsize=(max(3.0, 0.5 * cols + 1.5), max(2.5, 0.5 * rows + 0.8)))
-    im = ax.imshow(heat, cmap="viridis")
-    fig.colorbar(im, ax=ax, label="max_a r(s, a)" if result.state_action else "r(s)")
-    for s in range(n):
-        if terminal[s]:
-            continue
-        label = names[best[s]] if names is not None else str(best[s])
-        ax.text(s % cols, s // cols, label, ha="center", va="center", color="white", fontsize=9)
-    ax.set_xticks([])
-    ax.set_yticks([])
-    ax.set_title("learned reward and greedy policy")
-    fig.savefig(path, dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    return path
-
-
-# ---------------------------------------------------------------------------- command line
-
-
-def load_fit_config(cfg: Any) -> FitAppConfig:
-    """The typed, checked :class:`FitAppConfig` of ``cfg`` (Hydra's composed config or a mapping),
-    by :func:`torch_aitl.config.load_config`'s rules (group options by ``name``, unknown keys refused).
-
-    Raises:
-        ConfigError: the first invalid value, naming its key.
-    """
-    raw = _mapping_of(cfg)
-    implied: dict = {}
-    env = _group("env", raw.pop("env", None), "npz", implied)
-    # What selecting env=npz / env=gym sets for train.py (init_tasks, learner.radius) means nothing to
-    # a fit: Hydra composed it in; drop it where it is exactly what the option set.
-    for over in implied.values():
-        for k, v in over.items():
-            if raw.get(k) == v:
-                raw.pop(k)
-    reward = _group("reward", raw.pop("reward", None), "linear", implied)
-    c = _build(FitAppConfig, raw, "")
-    c.env, c.reward = env, reward
-    demos = next(f for f in fields(FitAppConfig) if f.name == "demos")
-    demos.metadata["check"]("demos", c.demos)  # mandatory: _build checks given values, not defaults
-    if isinstance(env, NpzEnvConfig):
-        env.check(expert=False)  # a fit needs no expert
-    else:
-        env.check()
-    reward.check()
-    if c.fit.features is not None and not c.fit.state_action:
-        _fail("fit.features", c.fit.features, "null unless fit.state_action=true (a state reward uses the world's features)")
-    if reward.neural and c.fit.state_action:
-        _fail("fit.state_action", True, f"false with reward={reward.name} (a reward network gives state rewards)")
-    _check_device(c.device)
-    return c
-
-
-def _register_fit() -> None:
-    from dataclasses import asdict
-
-    from hydra.core.config_store import ConfigStore
-
-    top = asdict(FitAppConfig())
-    for g in ("env", "reward"):
-        top.pop(g)
-    ConfigStore.instance().store(name="fit_base", node=top)
-
-
-def _load_features(path: str) -> Tensor:
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise ConfigError(f"fit.features={path!r} is invalid; expected a readable (S, A, d) .npy "
-                          f"({type(err).__name__}: {err})") from None
-    if not isinstance(arr, np.ndarray):
-        raise ConfigError(f"fit.features={path!r} is invalid; expected a single (S, A, d) .npy array")
-    return torch.from_numpy(arr)
-
-
-def run_fit(c: FitAppConfig, out_dir: str) -> tuple[FitResult, dict[str, str]]:
-    """Build the world, read the demonstrations, fit, write the outputs into ``out_dir``."""
-    from .demonstrations import load_demonstrations
-
-    dtype = {"float64": torch.float64, "float32": torch.float32}[c.dtype]
-    world = c.env.build(dtype=dtype, device=c.device)
-    try:
-        demos = load_demonstrations(c.demos, world.mdp)
-    except OSError as err:
-        raise ConfigError(f"demos={c.demos!r} is invalid; expected a readable .npz of demonstrations "
-                          f"({type(err).__name__}: {err})") from None
-    except ValueError as err:
-        raise ValueError(f"demos={c.demos!r}: {err}") from None
-    features = None if c.fit.features is None else _load_features(c.fit.features)
-    reward = c.reward.model if c.reward.neural else "linear"
-    seed = c.reward.init_seed if c.reward.neural else NeuralRewardConfig.init_seed
-    bar = None
-    if c.logging.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=c.fit.max_iter, desc=f"fit ({c.fit.optimizer})", unit="it")
-
-    def progress(row: dict[str, float]) -> None:
-        if bar is not None:
-            if row["iteration"] > 0:
-                bar.update(1)
-            bar.set_postfix(grad_norm=f"{row['grad_norm']:.2e}", ll=f"{row['log_likelihood']:.4g}")
-
-    try:
-        result = fit_reward(world.mdp, demos, reward=reward, state_action=c.fit.state_action, features=features,
-                            optimizer=c.fit.optimizer, l2=c.fit.l2, tol=c.fit.tol, max_iter=c.fit.max_iter,
-                            lr=c.fit.lr, seed=seed, callback=progress)
-    finally:
-        if bar is not None:
-            bar.close()
-    written = write_fit_outputs(out_dir, result, world, tensorboard=c.logging.tensorboard, figure=c.logging.figures)
-    return result, written
-
-
-def main() -> None:
-    """``python -m torch_aitl.fit env=npz env.path=M.npz demos=D.npz`` (conf/fit.yaml; docs/own-mdp-cli.md).
-
-    Exit status 2 with one line on bad input (``error: <key>=<value> is invalid; expected ...``);
-    the last line printed says where the outputs are.
-    """
-    import sys
-
-    import hydra
-    from hydra.core.hydra_config import HydraConfig
-
-    _register_fit()
-
-    @hydra.main(version_base="1.3", config_path="../conf", config_name="fit")
-    def app(cfg) -> None:
-        out_dir = HydraConfig.get().runtime.output_dir
-        try:
-            c = load_fit_config(cfg)
-            torch.set_num_threads(c.threads)
-            result, _ = run_fit(c, out_dir)
-        except (ConfigError, ValueError, TypeError) as err:
-            print(f"error: {err}", file=sys.stderr)
-            sys.exit(2)
-        status = "converged" if result.converged else "stopped (not converged)"
-        f = result.final
-        print(f"fit {status} after {result.iterations} iterations: log-likelihood {f['log_likelihood']:.6g}, "
-              f"||mu^D - mu^pi|| {f['mu_gap']:.3g}, grad norm {f['grad_norm']:.3g}")
-        print(f"outputs: {out_dir}")
-
-    app()
-
-
-if __name__ == "__main__":
-    main()

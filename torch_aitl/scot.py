@@ -17,7 +17,7 @@ demonstration ``xi`` implies the half-spaces of the ``(s, a)`` pairs it contains
    half-space that some candidate implies is implied by a pick.
 
 :func:`scot` runs the three steps; :func:`scot_experiment` also fits the batch MCE-IRL learner on
-the SCOT set and on random sets of the same size and measures both. ``python -m torch_aitl.scot`` (:func:`main`) runs :func:`scot_experiment` on any world of the
+the SCOT set and on random sets of the same size and measures both. ``aitl-scot`` (:mod:`torch_aitl.app.scot`) runs :func:`scot_experiment` on any world of the
 ``env`` config group and writes ``summary.json`` and ``table.md`` into its output directory.
 
 Choices the paper leaves open
@@ -72,7 +72,6 @@ __all__ = [
     "TABLE_HEADER",
     "table_row",
     "run_config",
-    "main",
 ]
 
 #: Defaults, in one place.
@@ -616,35 +615,3 @@ def run_config(cfg, out_dir: str | None = None) -> dict:
         with open(os.path.join(out_dir, "table.md"), "w") as f:
             f.write(TABLE_HEADER + "\n" + table_row(label, c.starts, out, seconds) + "\n")
     return summary
-
-
-def main() -> None:
-    """``python -m torch_aitl.scot [env=car env.layout_seed=1] [starts=all] [random_sets=10] ...``
-    (keys: :class:`~torch_aitl.config.ScotConfig`; ``-m`` sweeps, e.g. ``-m env.layout_seed=0,1,2``)."""
-    import sys
-
-    import hydra
-    from hydra.core.hydra_config import HydraConfig
-
-    from .config import ConfigError, load_scot_config
-
-    @hydra.main(version_base="1.3", config_path=None, config_name="scot_config")
-    def app(cfg) -> dict:
-        try:
-            c = load_scot_config(cfg)
-            torch.set_num_threads(c.threads)
-            out_dir = HydraConfig.get().runtime.output_dir
-            summary = run_config(c, out_dir)
-        except (ConfigError, ValueError) as err:
-            print(f"error: {err}", file=sys.stderr)
-            sys.exit(2)
-        print(TABLE_HEADER)
-        print(table_row(summary["world"], c.starts, summary, summary["seconds"]))
-        print(f"written: {out_dir}/summary.json, table.md")
-        return summary
-
-    app()
-
-
-if __name__ == "__main__":
-    main()

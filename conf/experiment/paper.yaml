@@ -12,4 +12,4 @@ hydra:
       init_tasks: "[0],[0,1,2,3],[0,1,2,3,4,5]"
   callbacks:
     paper_report:
-      _target_: torch_aitl.report.PaperReport
+      _target_: torch_aitl.app.report.PaperReport

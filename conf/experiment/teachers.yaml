@@ -14,4 +14,4 @@ hydra:
       teacher: agnostic,blackbox,curriculum,assistive_rollouts,assistive,synthetic
   callbacks:
     teachers_report:
-      _target_: torch_aitl.comparison.TeachersReport
+      _target_: torch_aitl.app.comparison.TeachersReport

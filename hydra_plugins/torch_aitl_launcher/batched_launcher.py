@@ -1,7 +1,7 @@
 """Hydra launcher ``hydra/launcher=batched``: a sweep's jobs as one batched program where they can be.
 
 Hydra imports every module of the ``hydra_plugins`` namespace package at start-up, so this one
-imports nothing heavy: the work is :func:`torch_aitl.launcher.launch` (docs/runs.md, "Sweeps"),
+imports nothing heavy: the work is :func:`torch_aitl.app.launcher.launch` (docs/runs.md, "Sweeps"),
 imported when a sweep sets the launcher up.
 """
 
@@ -32,12 +32,9 @@ class BatchedLauncher(Launcher):
         self.hydra_context: Optional[Any] = None
 
     def setup(self, *, hydra_context, task_function, config) -> None:
-        from torch_aitl.composes import share_composes
-
         self.config, self.hydra_context, self.task_function = config, hydra_context, task_function
-        share_composes(hydra_context.config_loader)  # each job composed once, for the sweeper's check and the launch
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int):
-        from torch_aitl.launcher import launch
+        from torch_aitl.app.launcher import launch
 
         return launch(self, job_overrides, initial_job_idx)

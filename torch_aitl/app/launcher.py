@@ -3,7 +3,7 @@
 :func:`run_jobs` is what ``train.py`` does for its run, and what the ``batched`` Hydra launcher
 (``hydra/launcher=batched``, ``hydra_plugins/torch_aitl_launcher``) does for a group of sweep
 jobs: lock every run directory, check every config, estimate the memory, write each job's
-``.hydra/``, run (:func:`torch_aitl.runner.run_many`: the jobs share the world, ``lambda*``, the
+``.hydra/``, run (:func:`torch_aitl.app.runner.run_many`: the jobs share the world, ``lambda*``, the
 initial fit and the process, and step in lockstep), then print where the outputs are and exit
 with the status ``train.py`` documents (docs/runs.md).
 
@@ -26,6 +26,7 @@ from typing import Any, Sequence
 
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
+from . import STARTED
 from .rundir import RunDirLocked, lock_run_dir, write_job_config
 
 __all__ = ["BATCHABLE", "JobSpec", "run_jobs", "batch_key", "launch"]
@@ -52,13 +53,10 @@ def _fail(code: int, message: str) -> None:
     sys.exit(code)
 
 
-def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_process=None,
-             keep_figure_process: bool = False, worlds: dict | None = None) -> list[dict]:
+def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: dict | None = None) -> list[dict]:
     """Run the jobs as one program (one job: ``train.py``'s run); returns their summaries.
 
-    ``figure_process``: the figure process ``train.py`` started before it imported torch
-    (:class:`torch_aitl.runner.FigureWorker`), for the program's figures; ``keep_figure_process``:
-    keep it afterwards for the sweep's report (:meth:`~torch_aitl.runner.FigureWorker.take_kept`);
+    ``started``: ``time.perf_counter()`` when the process started (summary.json's wall time);
     ``worlds``: the jobs' worlds, if already built (:func:`_fits`).
 
     Exits (``SystemExit``) with 3 if a run directory is held by another process, 2 for a bad
@@ -67,7 +65,7 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_p
     """
     import torch
 
-    from .config import ConfigError, validate
+    from ..config import ConfigError, validate
     from .runner import check_memory, run, run_many
 
     locks = []
@@ -89,14 +87,12 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, figure_p
                 if not spec.cfg.get("resume"):
                     check_memory(spec.cfg)  # also in run(); here so that a refused run leaves no .hydra/ behind
                     write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
-                summaries = [run(spec.cfg, spec.out_dir, overrides=spec.overrides, started=started,
-                                 figure_process=figure_process)]
+                summaries = [run(spec.cfg, spec.out_dir, overrides=spec.overrides, started=started)]
             else:
                 check_memory([s.cfg for s in specs])
                 for spec in specs:
                     write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
                 summaries = run_many([s.cfg for s in specs], [s.out_dir for s in specs], started=started,
-                                     figure_process=figure_process, keep_figure_process=keep_figure_process,
                                      shared=worlds)
         except (ConfigError, ValueError) as err:
             _fail(2, f"error: {err}")
@@ -141,7 +137,7 @@ def _fits(cfgs: Sequence[DictConfig], worlds: dict) -> bool:
     run one at a time). Worlds that the config alone cannot size (``env=npz``, ``env=gym``) are
     built for it, into ``worlds`` (:func:`~torch_aitl.experiment.build_world`'s cache), which the
     batched program then uses."""
-    from .experiment import build_world
+    from ..experiment import build_world
     from .runner import check_memory, estimate_memory
 
     try:
@@ -197,8 +193,6 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
         return batch_key(task_cfgs[i])
 
     groups = _groups([key_of(i) for i in range(len(sweep_cfgs))])
-    started = getattr(task_function, "__globals__", {}).get("STARTED")
-    take_figure_process = getattr(task_function, "__globals__", {}).get("take_figure_process", lambda: None)
     returns: list = [None] * len(sweep_cfgs)
     for group in groups:
         tasks = [task_cfgs[i] for i in group]
@@ -235,9 +229,7 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
             for i in members:
                 ctx.callbacks.on_job_start(config=sweep_cfgs[i], task_function=task_function)
             # Exits the sweep with the status of a job that did not finish.
-            # The figure process stays, warm, for the sweep's callbacks (the paper report draws there).
-            summaries = run_jobs(specs, started=started, figure_process=take_figure_process(),
-                                 keep_figure_process=True, worlds=worlds)
+            summaries = run_jobs(specs, started=STARTED, worlds=worlds)
             for i, ret, summary in zip(members, rets, summaries):
                 ret.return_value, ret.status = summary, JobStatus.COMPLETED
                 ret.task_name = JobRuntime.instance().get("name")

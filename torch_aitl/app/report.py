@@ -2,7 +2,7 @@
 
 ``python train.py -m experiment=paper`` runs the sweep and, through the Hydra callback
 :class:`PaperReport`, writes ``<sweep dir>/paper/``. The same report can be rebuilt from any sweep
-directory with ``python -m torch_aitl.report <sweep dir>``.
+directory with ``aitl-report <sweep dir>``.
 """
 
 from __future__ import annotations
@@ -125,9 +125,9 @@ def paper_report(sweep_dir: str, *, partial: bool = False) -> dict[str, Any]:
     curves, table rows and ``report.json`` entries are marked UNFINISHED.
 
     The two figures are drawn at once in the figure process the sweep's jobs drew theirs in, if it
-    was kept (:meth:`torch_aitl.runner.FigureWorker.keep`: matplotlib imported and warm, both
+    was kept (:meth:`torch_aitl.app.runner.FigureWorker.keep`: matplotlib imported and warm, both
     cores), else here; after a sweep, the jobs' metrics are read from the rows in memory
-    (:func:`torch_aitl.records.read_metrics`).
+    (:func:`torch_aitl.app.records.read_metrics`).
     """
     jobs = collect_jobs(sweep_dir, partial=partial, columns=COLUMNS)
     out = Path(sweep_dir) / "paper"
@@ -184,23 +184,12 @@ def paper_report(sweep_dir: str, *, partial: bool = False) -> dict[str, Any]:
 
 
 def _draw(requests: list[dict[str, Any]]) -> None:
-    """Draw the figures (:func:`torch_aitl.plots.draw` requests): in the kept figure process, else here."""
-    if not requests:
-        return
-    from .runner import FigureWorker
-
-    worker = FigureWorker.take_kept()
-    if worker is None:
+    """Draw the figures (:func:`torch_aitl.app.plots.draw` requests)."""
+    if requests:
         from .plots import draw
 
         for r in requests:
             draw(r)
-        return
-    try:
-        worker.submit(requests)
-        worker.result()  # draws here if the process failed
-    finally:
-        worker.close()
 
 
 class PaperReport(Callback):
@@ -218,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     partial = "--partial" in args
     rest = [a for a in args if a != "--partial"]
     if len(rest) != 1:
-        print("usage: python -m torch_aitl.report <sweep dir> [--partial]", file=sys.stderr)
+        print("usage: aitl-report <sweep dir> [--partial]", file=sys.stderr)
         return 2
     try:
         paper_report(rest[0], partial=partial)

@@ -3,7 +3,7 @@
 ``python train.py -m experiment=teachers`` runs one job per teacher (agnostic, blackbox,
 curriculum, assistive with limited feedback, assistive, synthetic) and, through the Hydra
 callback :class:`TeachersReport`, writes ``<sweep dir>/teachers/``: ``table.md``, ``teachers.png``
-and ``report.json``. ``python -m torch_aitl.comparison <sweep dir> [--no-scot]`` rebuilds it from
+and ``report.json``. ``python -m torch_aitl.app.comparison <sweep dir> [--no-scot]`` rebuilds it from
 any sweep directory.
 
 For every job: the demonstrations needed until the mean over runs of ``||lambda_t - lambda*||``,
@@ -149,7 +149,7 @@ def comparison_report(sweep_dir: str, *, scot: bool = True) -> dict[str, Any]:
             "above at the last step).", "",
             comparison_table(summaries), ""]
     if scot:
-        from .scot import TABLE_HEADER, run_config, table_row
+        from ..scot import TABLE_HEADER, run_config, table_row
 
         envs = {json.dumps(j["config"]["env"], sort_keys=True) for j in jobs}
         if len(envs) != 1:
@@ -191,6 +191,6 @@ class TeachersReport(Callback):
 if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if a != "--no-scot"]
     if len(args) != 1:
-        sys.exit("usage: python -m torch_aitl.comparison <sweep dir> [--no-scot]")
+        sys.exit("usage: python -m torch_aitl.app.comparison <sweep dir> [--no-scot]")
     comparison_report(args[0], scot="--no-scot" not in sys.argv)
     print((Path(args[0]) / "teachers" / "table.md").read_text())

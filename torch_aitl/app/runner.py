@@ -1,6 +1,6 @@
 """Run a configured experiment with its logs: ``metrics.csv``, TensorBoard, figures, checkpoints.
 
-Used by ``train.py`` (which first locks the run directory, :mod:`torch_aitl.rundir`). Rows are
+Used by ``train.py`` (which first locks the run directory, :mod:`torch_aitl.app.rundir`). Rows are
 buffered and written in blocks every ``logging.flush_every`` steps, at least
 ``logging.flush_seconds`` apart (a block a second at most by default); after each block the files
 are synced and a checkpoint is written atomically (write, then rename). The checkpoint records
@@ -23,22 +23,19 @@ import hashlib
 import json
 import math
 import os
-import pickle
 import signal
-import subprocess
-import sys
 import time
 from typing import Any, Sequence
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from .config import LoggingConfig
-from .experiment import Experiment, build_experiment, build_world, run_batched
+from ..config import LoggingConfig
+from ..experiment import Experiment, build_experiment, build_world, run_batched
 from .records import MetricsLog, TensorBoardLog, format_header, format_rows, tensorboard_last_step
 
 __all__ = ["CHECKPOINT", "RESUME_OVERRIDABLE", "Interrupted", "save_checkpoint", "load_checkpoint",
-           "resume_conflicts", "estimate_memory", "available_memory", "check_memory", "run", "run_many", "FigureWorker"]
+           "resume_conflicts", "estimate_memory", "available_memory", "check_memory", "run", "run_many"]
 
 CHECKPOINT = "checkpoint.pt"
 FORMAT = 2  # 2: the checkpoint records the logs (rows, size, digest, TensorBoard step)
@@ -54,7 +51,7 @@ def save_checkpoint(path: str, exp: Experiment, cfg_yaml: str, *, log: dict | No
                     timing: dict | None = None) -> None:
     """Atomically write the run's state (tensors, ints and strings only: loads with ``weights_only=True``).
 
-    ``log``: what the logs hold (:meth:`~torch_aitl.records.MetricsLog.record` plus ``tb_step``);
+    ``log``: what the logs hold (:meth:`~torch_aitl.app.records.MetricsLog.record` plus ``tb_step``);
     ``timing``: ``wall_seconds``, ``loop_seconds``, ``processes`` so far.
     """
     streams = exp.teacher.ctx.streams
@@ -251,7 +248,7 @@ def estimate_memory(cfg: DictConfig, world=None) -> int | None:
     R, T = int(cfg.runs), int(cfg.steps)
     M = int(OmegaConf.select(cfg, "teacher.demos_per_start", default=0) or 0)
     if _is_car(cfg):
-        from .envs.car_world import ACTIONS, FEATURE_NAMES
+        from ..envs.car_world import ACTIONS, FEATURE_NAMES
 
         lanes = env.get("lanes")
         K = (len(lanes) if lanes is not None else 8) * int(env.get("lanes_per_task", 1) or 1)
@@ -262,8 +259,8 @@ def estimate_memory(cfg: DictConfig, world=None) -> int | None:
         return 8 * R * per_run + _FIXED_CAR
     if world is None:
         return None
-    from . import linsolve
-    from .teachers import POOL_CHUNK_BYTES
+    from .. import linsolve
+    from ..teachers import POOL_CHUNK_BYTES
 
     mdp = world.mdp
     S, A, d, H = mdp.num_states, mdp.num_actions, mdp.num_features, int(world.horizon)
@@ -420,7 +417,7 @@ class _Job:
             "wall_seconds": self.wall0 + time.perf_counter() - self.started,
             "loop_seconds": self.loop0 + loop_seconds,
             "processes": self.processes,
-            "timing": "wall_seconds: the whole run, from each process's start (imports included) to this summary, "
+            "timing": "wall_seconds: the whole run, from each process's start (the import of torch_aitl.app) to this summary, "
                       "summed over its processes (resumes); loop_seconds: the teaching loop with its logging and "
                       "checkpoints only, summed likewise; processes: how many processes ran it (the jobs of a "
                       "batched sweep share one process, its loop and its start-up)",
@@ -433,15 +430,12 @@ class _Job:
         return summary
 
 
-def run(cfg: DictConfig, out_dir: str, *, overrides: Sequence[str] = (), started: float | None = None,
-        figure_process: subprocess.Popen | None = None) -> dict[str, Any]:
+def run(cfg: DictConfig, out_dir: str, *, overrides: Sequence[str] = (), started: float | None = None) -> dict[str, Any]:
     """Run (or resume) the experiment of ``cfg`` and write its logs to ``out_dir``; returns the summary.
 
     Args:
         overrides: the command line's overrides (checked against the saved config on resume).
         started: ``time.perf_counter()`` when the process started (default: now), for the wall time.
-        figure_process: a figure process already started (``train.py`` starts one before it imports
-            torch, :class:`FigureWorker`); used if the run draws figures, else let go.
 
     Returns:
         The summary (also ``summary.json``); for an interrupted run ``{"interrupted": True,
@@ -451,7 +445,7 @@ def run(cfg: DictConfig, out_dir: str, *, overrides: Sequence[str] = (), started
         ValueError: a resume that conflicts with the saved run or whose checkpoint is unusable, or
             a run too big for the memory available.
     """
-    return run_many([cfg], [out_dir], overrides=overrides, started=started, figure_process=figure_process)[0]
+    return run_many([cfg], [out_dir], overrides=overrides, started=started)[0]
 
 
 def _prepare(cfgs, out_dirs, overrides) -> tuple:
@@ -479,8 +473,7 @@ def _prepare(cfgs, out_dirs, overrides) -> tuple:
 
 
 def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: Sequence[str] = (),
-             started: float | None = None, figure_process: subprocess.Popen | None = None,
-             keep_figure_process: bool = False, shared: dict | None = None) -> list[dict[str, Any]]:
+             started: float | None = None, shared: dict | None = None) -> list[dict[str, Any]]:
     """Run several experiments as ONE batched program, each with its own logs in its own directory.
 
     The experiments share what their configs share (world, target, initial fit:
@@ -488,43 +481,22 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
     (:func:`~torch_aitl.experiment.run_batched`); every directory gets exactly what :func:`run`
     alone would write there (the rows are those of the experiment run alone). A signal stops all
     of them after the current step, each with its logs and a checkpoint, so that each can be
-    resumed alone (``resume=<its dir>``). Only :func:`run` (one config) resumes. ``figure_process``:
-    as for :func:`run`. ``keep_figure_process``: once the figures are drawn, keep the (warm) figure
-    process for a later :meth:`FigureWorker.take_kept` (a sweep's report) instead of ending it.
+    resumed alone (``resume=<its dir>``). Only :func:`run` (one config) resumes.
     ``shared``: :func:`~torch_aitl.experiment.build_world`'s cache of worlds already built for these
     configs (the launcher's memory check), used instead of building them again.
 
     Returns:
         one summary per config, as :func:`run`'s (all interrupted, or all finished).
     """
-    try:
-        prepared = _prepare(cfgs, out_dirs, overrides)
-    except BaseException:
-        FigureWorker.let_go(figure_process)
-        raise
+    prepared = _prepare(cfgs, out_dirs, overrides)
     if prepared[0] == "finished":
-        FigureWorker.let_go(figure_process)
         return prepared[1]
     _, cfgs, state = prepared
     started = time.perf_counter() if started is None else started
-    figures = any(bool((c.get("logging", {}) or {}).get("figures", True)) for c in cfgs)
-    if not figures:
-        FigureWorker.let_go(figure_process)
-    worker = FigureWorker(figure_process) if figures else None  # imports matplotlib meanwhile
-    done = False
-    try:
-        summaries = _run_many(cfgs, out_dirs, state, started, worker, {} if shared is None else shared)
-        done = not any(s.get("interrupted") for s in summaries)
-        return summaries
-    finally:
-        if worker is not None:
-            if done and keep_figure_process:
-                worker.keep()
-            else:
-                worker.close()
+    return _run_many(cfgs, out_dirs, state, started, {} if shared is None else shared)
 
 
-def _run_many(cfgs, out_dirs, state, started, worker, shared: dict) -> list[dict[str, Any]]:
+def _run_many(cfgs, out_dirs, state, started, shared: dict) -> list[dict[str, Any]]:
     # shared: build_experiment's sharing (the world first: sized before anything else is built)
     check_memory(cfgs, [build_world(c, shared=shared) for c in cfgs])
     if state is not None:
@@ -597,27 +569,25 @@ def _run_many(cfgs, out_dirs, state, started, worker, shared: dict) -> list[dict
             bar.close()
     loop_seconds = time.perf_counter() - loop_start
     if stop:
-        if worker is not None:
-            worker.close()
         return [job.interrupted(stop["signal"]) for job in jobs]
-    requests = [_figure_requests(job.out_dir, job.exp, job.log) if job.figures else [] for job in jobs]
-    flat = [r for rs in requests for r in rs]
-    if worker is not None:  # it draws them on every core (plots.draw_all) while this process waits
-        worker.submit(flat)
-    for job in jobs:  # while the figures are drawn
+    summaries = []
+    for job in jobs:
         job.outcome()
-    sizes = iter(worker.result() if worker is not None else [])
-    return [job.finish(loop_seconds, (rs, [next(sizes) for _ in rs]) if job.figures else None)
-            for job, rs in zip(jobs, requests)]
+        figures = None
+        if job.figures:
+            from .plots import draw  # matplotlib: only for runs that draw
+
+            requests = _figure_requests(job.out_dir, job.exp, job.log)
+            figures = requests, [draw(r) for r in requests]
+        summaries.append(job.finish(loop_seconds, figures))
+    return summaries
 
 
 def _figure_requests(out_dir: str, exp: Experiment, log: MetricsLog) -> list[dict[str, Any]]:
-    """The two figures of a finished run as :func:`torch_aitl.plots.draw` requests."""
+    """The two figures of a finished run as :func:`torch_aitl.app.plots.draw` requests."""
     tables = log.tables()
     p = exp.probes
     init = "".join(f"T{k}" for k in exp.init_tasks) or "none"
-    # Only the columns the figures draw travel to the figure process (a fifth of the table: the
-    # whole tables of a paper sweep were 10 MB through a pipe, half a second on a busy machine).
     drawn = ["lambda_dist", *(f"mu_dist_T{k}" for k in p.mu_tasks), *(f"mu_gap_{f}" for f in p.feature_gaps)]
     curves = {k: {c: v[c] for c in drawn if c in v} for k, v in tables.items()}
     return [
@@ -626,117 +596,3 @@ def _figure_requests(out_dir: str, exp: Experiment, log: MetricsLog) -> list[dic
         {"kind": "curriculum", "task_tables": {f"{k}, initial skills {init}": v["task"] for k, v in tables.items()},
          "num_tasks": exp.world.num_tasks, "path": os.path.join(out_dir, "curriculum.png"), "dpi": 110},
     ]
-
-
-class FigureWorker:
-    """A process that imports matplotlib while the run teaches, then draws the run's figures.
-
-    Started when a run that draws figures begins: matplotlib's import (0.4-0.8 s) then overlaps
-    the set-up and the loop on another core instead of following them. It runs
-    :func:`torch_aitl.plots.serve` by file path (that module imports only numpy and
-    matplotlib, not torch), in its own session (a Ctrl-C meant for the run does not reach it;
-    the run's end or death closes its input and it exits). Whatever goes wrong there (no
-    process, a crash, an error), :meth:`draw` draws in this process instead.
-    """
-
-    #: Environment of the process: one thread each (it forks to draw on several cores, and BLAS
-    #: threads and fork do not mix).
-    ENV = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-
-    @staticmethod
-    def command(plots: str | None = None) -> list[str]:
-        """The process's command line (``plots``: the path of ``torch_aitl/plots.py``, this package's
-        by default). ``train.py`` starts the same command before it imports torch."""
-        plots = plots or os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py")
-        # No script directory on sys.path: torch_aitl/io.py must not shadow the standard library's io.
-        code = ("import sys; sys.path[:] = [p for p in sys.path if p not in ('', '.')]; import runpy; "
-                f"runpy.run_path({plots!r})['serve'](); import os; os._exit(0)")
-        return [sys.executable, "-c", code]
-
-    def __init__(self, started: subprocess.Popen | None = None) -> None:
-        """Start the process, or adopt ``started`` (``train.py``'s, started before torch was imported)
-        if it runs :meth:`command` and is still alive (else it is let go and a new one starts)."""
-        self.requests: list[dict[str, Any]] = []
-        if started is not None and started.args == self.command() and started.poll() is None:
-            self.proc = started
-            return
-        if started is not None:
-            FigureWorker.let_go(started)
-        try:
-            self.proc = subprocess.Popen(self.command(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=subprocess.DEVNULL, start_new_session=True,
-                                         env={**os.environ, **self.ENV})
-        except OSError:
-            self.proc = None
-
-    @staticmethod
-    def let_go(proc: subprocess.Popen | None) -> None:
-        """End a process that will get no requests, without waiting for it (it exits at the end of its input)."""
-        if proc is not None:
-            for stream in (proc.stdin, proc.stdout):
-                try:
-                    stream.close()
-                except Exception:  # noqa: BLE001
-                    pass
-
-    def submit(self, requests: list[dict[str, Any]]) -> None:
-        """Hand the requests over (the process draws while this one writes the summaries)."""
-        self.requests = requests
-        if self.proc is not None:
-            data = pickle.dumps(requests)  # framed as plots.frame frames it (that module imports matplotlib)
-            try:
-                self.proc.stdin.write(len(data).to_bytes(8, "little") + data)
-                self.proc.stdin.flush()
-            except OSError:  # the process is gone
-                self.close()
-
-    def result(self) -> list[tuple[int, int]]:
-        """Wait for the figures of :meth:`submit` (their PNG files written); each one's ``(width, height)``.
-
-        The process stays for more (:meth:`submit` again, or :meth:`keep` it for a sweep's
-        report) until :meth:`close`; after a failure there it is closed and this process draws."""
-        reply = None
-        if self.proc is not None:
-            try:
-                head = self.proc.stdout.read(8)
-                out = self.proc.stdout.read(int.from_bytes(head, "little")) if len(head) == 8 else b""
-                reply = pickle.loads(out) if out else None
-            except Exception:  # noqa: BLE001 - any failure there: draw here
-                reply = None
-            if not isinstance(reply, list):
-                self.close()
-        if not isinstance(reply, list) or len(reply) != len(self.requests):
-            from .plots import draw  # in this process, so that a real error shows its traceback
-
-            reply = [draw(r) for r in self.requests]
-        return reply
-
-    _kept: "FigureWorker | None" = None
-
-    def keep(self) -> None:
-        """Keep this (warm) process for the next :meth:`take_kept` in this process, e.g. a sweep's
-        report after its jobs (one at most: an earlier one is closed). It ends with this process."""
-        old, FigureWorker._kept = FigureWorker._kept, self if self.proc is not None else None
-        if old is not None and old is not self:
-            old.close()
-
-    @staticmethod
-    def take_kept() -> "FigureWorker | None":
-        """The process :meth:`keep` kept, if it is still there (``None`` otherwise)."""
-        worker, FigureWorker._kept = FigureWorker._kept, None
-        if worker is not None and (worker.proc is None or worker.proc.poll() is not None):
-            worker.close()
-            return None
-        return worker
-
-    def close(self) -> None:
-        """Let the process go (also when there is nothing to draw: an interrupted run)."""
-        if self.proc is not None:
-            try:
-                if not self.proc.stdin.closed:
-                    self.proc.stdin.close()
-                self.proc.wait(timeout=10)
-            except Exception:  # noqa: BLE001
-                self.proc.kill()
-            self.proc.stdout.close()
-            self.proc = None

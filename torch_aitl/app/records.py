@@ -4,7 +4,7 @@ Rows arrive one step at a time but are written in blocks (``(n, R, C)`` arrays, 
 block), which is what makes logging cheap next to the teaching step. :class:`MetricsLog` keeps
 every row written so far, the file's byte count and its SHA-256, so that a checkpoint can record
 exactly what ``metrics.csv`` must hold, and :func:`format_rows` can rewrite the file byte for
-byte from that record (:mod:`torch_aitl.runner` verifies logs on resume with them).
+byte from that record (:mod:`torch_aitl.app.runner` verifies logs on resume with them).
 """
 
 from __future__ import annotations
@@ -357,7 +357,7 @@ class EventFile:
         self._file = open(self.path, "wb")
         self._event = Event
         self.write([Event(wall_time=time.time(), file_version="brain.Event:2",
-                          source_metadata=SourceMetadata(writer="torch_aitl.records"))])
+                          source_metadata=SourceMetadata(writer="torch_aitl.app.records"))])
         if purge_step is not None:
             self.write([Event(step=purge_step, file_version="brain.Event:2"),
                         Event(step=purge_step, session_log=SessionLog(status=SessionLog.START))])

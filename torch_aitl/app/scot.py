@@ -1,0 +1,49 @@
+"""``aitl-scot`` (``python -m torch_aitl.app.scot``): SCOT on a world of the ``env`` group, from the command line.
+
+``aitl-scot [env=car env.layout_seed=1] [starts=all] [random_sets=10] ...`` runs
+:func:`torch_aitl.scot.run_config` (keys: :class:`~torch_aitl.config.ScotConfig`; ``-m`` sweeps,
+e.g. ``-m env.layout_seed=0,1,2``) and writes ``summary.json`` and ``table.md``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..scot import TABLE_HEADER, run_config, table_row
+from .config import register
+
+__all__ = ["main"]
+
+
+def main() -> None:
+    """``aitl-scot [env=car env.layout_seed=1] [starts=all] [random_sets=10] ...``
+    (keys: :class:`~torch_aitl.config.ScotConfig`; ``-m`` sweeps, e.g. ``-m env.layout_seed=0,1,2``)."""
+    import sys
+
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
+
+    from ..config import ConfigError, load_scot_config
+
+    register()
+
+    @hydra.main(version_base="1.3", config_path=None, config_name="scot_config")
+    def app(cfg) -> dict:
+        try:
+            c = load_scot_config(cfg)
+            torch.set_num_threads(c.threads)
+            out_dir = HydraConfig.get().runtime.output_dir
+            summary = run_config(c, out_dir)
+        except (ConfigError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            sys.exit(2)
+        print(TABLE_HEADER)
+        print(table_row(summary["world"], c.starts, summary, summary["seconds"]))
+        print(f"written: {out_dir}/summary.json, table.md")
+        return summary
+
+    app()
+
+
+if __name__ == "__main__":
+    main()
