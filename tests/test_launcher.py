@@ -138,10 +138,10 @@ def _modules_after_run(tmp_path, *overrides):
 
 def test_the_default_run_imports_neither_dynamo_nor_matplotlib_without_figures(tmp_path):
     # The default initial fit (Newton, no torch.optim): no torch._dynamo; no figures: no matplotlib.
-    dynamo, mpl, tb_writer, absl = _modules_after_run(tmp_path, f"hydra.run.dir={tmp_path / 'a'}", "steps=3", "runs=2",
+    dynamo, mpl, tb_writer, _ = _modules_after_run(tmp_path, f"hydra.run.dir={tmp_path / 'a'}", "steps=3", "runs=2",
                                                       "logging.progress=false", "logging.figures=false")
     assert not dynamo and not mpl
-    assert not tb_writer and not absl  # TensorBoard's events are written with its protobuf modules only
+    assert tb_writer  # TensorBoard's events are written by its SummaryWriter
     assert any((tmp_path / "a" / "tb").iterdir())
 
 

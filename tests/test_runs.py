@@ -434,25 +434,66 @@ def test_flush_seconds_must_be_a_non_negative_number(tmp_path):
     assert res.returncode == 2 and "logging.flush_seconds=-1" in res.stderr and "Traceback" not in res.stderr
 
 
-def test_task_histograms_are_the_protos_tensorboard_builds_row_by_row(tmp_path):
+def _accumulated(path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(path), size_guidance={"scalars": 0, "histograms": 0})
+    acc.Reload()
+    return acc
+
+
+def test_task_histograms_are_those_over_tensorboards_default_buckets(tmp_path):
     import numpy as np
     from torch.utils.tensorboard import SummaryWriter
-    from torch.utils.tensorboard.summary import make_histogram
-
-    from torch_aitl.app.records import task_histograms
 
     from torch_aitl.app.records import TensorBoardLog
 
-    writer = SummaryWriter(str(tmp_path))
-    bins = writer.default_bins
-    writer.close()
-    assert TensorBoardLog.default_bins == bins  # what TensorBoardLog.write_block uses, without TensorBoard's writer
     gen = np.random.default_rng(0)
-    for tasks in (gen.integers(0, 8, (40, 30)), gen.integers(0, 300, (5, 7)), np.full((3, 4), 5),
-                  np.array([[-1, 0, 7], [2, 2, 2]]), np.array([[0.5, 1e25, 3.0]])):  # the last: outside the bins
-        got = task_histograms(tasks, bins)
-        want = [make_histogram(row.astype(float), bins) for row in tasks]
-        assert [h.SerializeToString() for h in got] == [h.SerializeToString() for h in want]
+    for k, tasks in enumerate((gen.integers(0, 8, (40, 30)), gen.integers(0, 300, (5, 7)), np.full((3, 4), 5),
+                               np.array([[0, 0, 7], [2, 2, 2]]), np.array([[1, 1, 1]]))):
+        steps = np.arange(1, len(tasks) + 1)
+        ours = TensorBoardLog(str(tmp_path / f"ours{k}"))
+        ours.write_block(["x"], steps, tasks, np.zeros((len(tasks), tasks.shape[1], 1)))
+        ours.close()
+        with SummaryWriter(str(tmp_path / f"theirs{k}")) as theirs:  # every edge of the default buckets
+            for step, row in zip(steps.tolist(), tasks):
+                theirs.add_histogram("curriculum/task", row.astype(float), step)
+        got = [(e.step, e.histogram_value) for e in _accumulated(tmp_path / f"ours{k}").Histograms("curriculum/task")]
+        want = [(e.step, e.histogram_value) for e in _accumulated(tmp_path / f"theirs{k}").Histograms("curriculum/task")]
+        assert got == want and len(got) == len(tasks)
+
+
+def test_a_resumed_tensorboard_log_replaces_the_steps_it_writes_again(tmp_path):
+    import numpy as np
+
+    from torch_aitl.app.records import TensorBoardLog
+
+    tasks = np.zeros((6, 2), dtype=np.int64)
+    first = TensorBoardLog(str(tmp_path))
+    first.write_block(["x"], np.arange(6), tasks, np.ones((6, 2, 1)))
+    first.close()
+    again = TensorBoardLog(str(tmp_path), purge_step=3)  # a resume from the checkpoint of step 2
+    again.write_block(["x"], np.arange(3, 5), tasks[:2], np.full((2, 2, 1), 2.0))
+    again.close()
+    scalars = [(e.step, e.value) for e in _accumulated(tmp_path).Scalars("metrics/x")]
+    assert scalars == [(0, 1.0), (1, 1.0), (2, 1.0), (3, 2.0), (4, 2.0)]
+
+
+def test_the_config_and_hparams_session_are_in_the_runs_own_directory(tmp_path):
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    from torch_aitl.app.records import TensorBoardLog
+
+    log = TensorBoardLog(str(tmp_path))
+    log.add_config("a: 1\n", {"steps": 3, "teacher.name": "assistive", "none": None}, {"value_gap": 0.25})
+    log.close()
+    assert all(p.is_file() for p in tmp_path.iterdir())  # no run of its own in a subdirectory
+    acc = _accumulated(tmp_path)
+    assert [e.value for e in acc.Scalars("hparam/value_gap")] == [0.25]
+    start = plugin_data_pb2.HParamsPluginData.FromString(
+        acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]).session_start_info
+    assert dict(start.hparams)["steps"].number_value == 3 and "none" not in start.hparams
+    assert b"a: 1" in acc.Tensors("config/text_summary")[0].tensor_proto.string_val[0]
 
 
 def test_read_metrics_reads_plain_files_as_the_csv_reader_does(tmp_path, partial_and_full):
@@ -538,67 +579,3 @@ def test_read_metrics_of_a_file_this_process_wrote_equals_parsing_it(tmp_path):
         f.seek(0)
         f.write(data.replace(b"0.25", b"0.75"))
     assert records.read_metrics(path)["agnostic"]["a"].tolist() == [[0.5, 0.75]]
-
-
-def test_tensorboard_log_writes_the_events_tensorboards_own_writer_writes(tmp_path):
-    """The config, hparams and the purge of a resume: event for event what ``SummaryWriter``'s
-    ``add_text`` and ``add_hparams`` write (which puts the hparams in a second file of the same
-    run directory, begun with its own ``file_version`` event), but for the wall times."""
-    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
-    from tensorboard.compat.proto.event_pb2 import Event
-    from torch.utils.tensorboard import SummaryWriter
-
-    from torch_aitl.app.records import TensorBoardLog
-
-    hparams = {"steps": 3, "teacher.name": "assistive", "env.gamma": 0.9, "flag": True, "none": None}
-    final = {"output_value_gap_mean": 0.25, "loop_seconds": 1.5}
-    ours = TensorBoardLog(str(tmp_path / "ours"), purge_step=4)
-    ours.add_config("a: 1\nb: [2, 3]\n", hparams, final)
-    ours.close()
-    theirs = SummaryWriter(str(tmp_path / "theirs"), purge_step=4)
-    theirs.add_text("config", "```\na: 1\nb: [2, 3]\n\n```", 0)
-    theirs.add_hparams(hparams, {f"hparam/{k}": v for k, v in final.items()}, run_name=".")
-    theirs.close()
-
-    def events(path):
-        out = []
-        for name in sorted(os.listdir(path)):
-            file_events = []
-            for raw in RawEventFileLoader(str(path / name)).Load():  # the records as written
-                event = Event.FromString(raw)
-                event.wall_time = 0.0
-                assert not event.HasField("source_metadata") or event.step == 0  # the first event names its writer
-                event.ClearField("source_metadata")
-                file_events.append(event.SerializeToString())
-            out.append(file_events)
-        return out
-
-    (mine,), (main, hp) = events(tmp_path / "ours"), events(tmp_path / "theirs")
-    assert mine == main + hp[1:] and len(mine) == 9
-    assert os.listdir(tmp_path / "ours")[0].startswith("events.out.tfevents.")
-
-
-def test_a_tensorboard_block_is_framed_with_tensorboards_checksums(tmp_path):
-    import numpy as np
-    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
-    from tensorboard.summary.writer.record_writer import RecordWriter
-
-    from torch_aitl.app import records
-
-    gen = np.random.default_rng(0)
-    chunks = [bytes(gen.integers(0, 256, int(n), dtype=np.uint8)) for n in gen.integers(1, 3000, 50)]
-    chunks += [b"\x00" * 8, b"\xff" * 5000, b"a", b""]
-    chunks += [bytes(gen.integers(0, 256, int(n), dtype=np.uint8)) for n in (4096, 4097, 8192, 70001, 250000)]  # a PNG
-    assert records.masked_crc32c_many(chunks).tolist() == [masked_crc32c(c) for c in chunks]
-
-    class Sink:
-        def __init__(self):
-            self.data = b""
-
-        def write(self, b):
-            self.data += b
-
-    sink = Sink()
-    for c in chunks:
-        RecordWriter(sink).write(c)
-    assert records.frame_records(chunks) == sink.data

@@ -111,16 +111,14 @@ def write_fit_outputs(out_dir: str | os.PathLike, result: FitResult, world: Any 
         json.dump(summary, f, indent=2)
     written["summary"] = path
 
-    if tensorboard:  # one scalar event per column and iteration, as add_scalar writes them
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
-        from .records import EventFile
+    if tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
 
         path = os.path.join(out_dir, "tensorboard")
-        events = EventFile(path)
-        events.summaries([(Summary(value=[Summary.Value(tag=f"fit/{k}", simple_value=float(row[k]))]), row["iteration"])
-                          for row in result.history for k in _COLUMNS[1:]])
-        events.close()
+        with SummaryWriter(path) as writer:
+            for row in result.history:
+                for k in _COLUMNS[1:]:
+                    writer.add_scalar(f"fit/{k}", float(row[k]), row["iteration"])
         written["tensorboard"] = path
 
     grid = getattr(world, "grid_shape", None)

@@ -13,16 +13,14 @@ import csv
 import hashlib
 import io
 import os
-import struct
-import time
-from itertools import chain, count
+from itertools import chain
 from typing import Mapping, Sequence
 
 import numpy as np
 import torch
 
-__all__ = ["ID_COLUMNS", "MetricsLog", "TensorBoardLog", "EventFile", "format_header", "format_rows", "read_metrics",
-           "tables_of", "task_histograms", "text_summary", "hparams_summaries", "tensorboard_last_step"]
+__all__ = ["ID_COLUMNS", "MetricsLog", "TensorBoardLog", "format_header", "format_rows", "read_metrics",
+           "tables_of", "tensorboard_last_step"]
 
 Tensor = torch.Tensor
 ID_COLUMNS = ("teacher", "run", "step", "task")
@@ -322,265 +320,74 @@ def _read_plain(text: str) -> dict[str, dict[str, np.ndarray]] | None:
     return out
 
 
-def _default_bins() -> list[float]:
-    """TensorBoard's histogram bucket edges (``torch.utils.tensorboard.SummaryWriter.default_bins``):
-    ``-1e20 .. -1e-12``, 0, ``1e-12 .. 1e20``, each edge 1.1 times the last."""
-    v, edges = 1e-12, []
-    while v < 1e20:
-        edges.append(v)
-        v *= 1.1
-    return [-e for e in reversed(edges)] + [0] + edges
-
-
-_EVENT_FILES = count()  # the last field of an event file's name: unique in this process
-
-
-class EventFile:
-    """One TensorBoard event file in ``log_dir``, written synchronously (no writer thread).
-
-    Named and begun as TensorBoard's own writer does it (``events.out.tfevents.<time>.<host>.
-    <pid>.<n>``, a ``file_version`` event first); ``purge_step`` adds the events that tell
-    TensorBoard to drop what earlier files logged from that step on (a resume). Records are
-    framed by :func:`frame_records`, a whole block in one write. Only TensorBoard's protobuf
-    modules are imported (``torch.utils.tensorboard`` imports ``absl`` and TensorBoard's
-    summary API: 0.13 s of a 3.5 s run).
-    """
-
-    def __init__(self, log_dir: str, *, purge_step: int | None = None) -> None:
-        import socket
-
-        from tensorboard.compat.proto.event_pb2 import Event, SessionLog, SourceMetadata
-
-        os.makedirs(log_dir, exist_ok=True)
-        name = "events.out.tfevents.%010d.%s.%s.%s" % (time.time(), socket.gethostname(), os.getpid(), next(_EVENT_FILES))
-        self.path = os.path.join(log_dir, name)
-        self._file = open(self.path, "wb")
-        self._event = Event
-        self.write([Event(wall_time=time.time(), file_version="brain.Event:2",
-                          source_metadata=SourceMetadata(writer="torch_aitl.app.records"))])
-        if purge_step is not None:
-            self.write([Event(step=purge_step, file_version="brain.Event:2"),
-                        Event(step=purge_step, session_log=SessionLog(status=SessionLog.START))])
-        self.flush()
-
-    def write(self, events: Sequence) -> None:
-        """Append ``events`` (``Event`` protos) in one framed write."""
-        self._file.write(frame_records([e.SerializeToString() for e in events]))
-
-    def summaries(self, summaries: Sequence[tuple], wall_time: float | None = None) -> None:
-        """Append ``(Summary, step)`` pairs, each as an event (``step=None``: no step, as TensorBoard's
-        ``add_summary`` without one), stamped ``wall_time`` (default: now)."""
-        now = time.time() if wall_time is None else wall_time
-        self.write([self._event(summary=s, wall_time=now) if step is None else
-                    self._event(summary=s, wall_time=now, step=int(step)) for s, step in summaries])
-
-    def flush(self) -> None:
-        self._file.flush()
-
-    def close(self) -> None:
-        if not self._file.closed:
-            self._file.close()
-
-
-def text_summary(tag: str, text: str):
-    """A TensorBoard text-plugin summary of ``text`` (tag ``<tag>/text_summary``, as ``add_text`` writes it)."""
-    from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
-    from tensorboard.compat.proto.tensor_pb2 import TensorProto
-    from tensorboard.compat.proto.tensor_shape_pb2 import TensorShapeProto
-    from tensorboard.plugins.text.plugin_data_pb2 import TextPluginData
-
-    meta = SummaryMetadata(plugin_data=SummaryMetadata.PluginData(
-        plugin_name="text", content=TextPluginData(version=0).SerializeToString()))
-    tensor = TensorProto(dtype="DT_STRING", string_val=[text.encode("utf_8")],
-                         tensor_shape=TensorShapeProto(dim=[TensorShapeProto.Dim(size=1)]))
-    return Summary(value=[Summary.Value(tag=tag + "/text_summary", metadata=meta, tensor=tensor)])
-
-
-def hparams_summaries(hparams: Mapping[str, float | int | str | bool], metrics: Sequence[str]) -> list:
-    """The hparams plugin's three summaries (experiment, session start, session end) for ``hparams``
-    (numbers, bools as numbers, strings) and the metric tags ``metrics``, as ``add_hparams`` writes them."""
-    from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
-    from tensorboard.plugins.hparams.api_pb2 import DataType, Experiment, HParamInfo, MetricInfo, MetricName, Status
-    from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData, SessionEndInfo, SessionStartInfo
-
-    start, infos = SessionStartInfo(), []
-    for k, v in hparams.items():
-        if v is None:
-            continue
-        if isinstance(v, (int, float)):  # bools too, as add_hparams does
-            start.hparams[k].number_value = v
-            kind = "DATA_TYPE_FLOAT64"
-        elif isinstance(v, str):
-            start.hparams[k].string_value = v
-            kind = "DATA_TYPE_STRING"
-        else:
-            raise ValueError(f"hparams[{k!r}]: expected a number, bool or string, got {type(v).__name__}")
-        infos.append(HParamInfo(name=k, type=DataType.Value(kind)))
-    experiment = Experiment(hparam_infos=infos, metric_infos=[MetricInfo(name=MetricName(tag=m)) for m in metrics])
-
-    def summary(tag: str, **content):
-        data = HParamsPluginData(version=0, **content).SerializeToString()
-        meta = SummaryMetadata(plugin_data=SummaryMetadata.PluginData(plugin_name="hparams", content=data))
-        return Summary(value=[Summary.Value(tag=tag, metadata=meta)])
-
-    return [summary("_hparams_/experiment", experiment=experiment),
-            summary("_hparams_/session_start_info", session_start_info=start),
-            summary("_hparams_/session_end_info", session_end_info=SessionEndInfo(status=Status.Value("STATUS_SUCCESS")))]
-
-
 class TensorBoardLog:
-    """Means over runs as scalars, the chosen tasks as a histogram, figures and the config.
+    """Means over runs as scalars, the chosen tasks as a histogram, figures and the config, written
+    by TensorBoard's ``SummaryWriter`` (``torch.utils.tensorboard``).
 
     ``purge_step``: on resume, the first step this process writes; TensorBoard then ignores what
     earlier processes wrote from that step on.
     """
 
-    default_bins = _default_bins()
-
     def __init__(self, log_dir: str, *, purge_step: int | None = None) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
         self.log_dir = log_dir
-        self.events = EventFile(log_dir, purge_step=purge_step)
+        # The writer's thread flushes at most every 2 minutes (its default); the run flushes at
+        # each checkpoint instead, so that what a checkpoint records is on disk.
+        self.writer = SummaryWriter(log_dir, purge_step=purge_step)
 
     def write_block(self, columns: Sequence[str], steps: np.ndarray, tasks: np.ndarray, values: np.ndarray) -> None:
         """Log a block of rows: ``steps (n,)``, ``tasks (n, R)``, ``values (n, R, C)`` (NaN: not logged).
 
-        One event per step carries all of its scalars (the same values ``add_scalar`` would write,
-        one event each): the per-call overhead of the writer was as large as the teaching step.
+        Per step: ``metrics/<column>`` (the mean over runs), ``teacher/<delta|beta>_max``,
+        ``curriculum/task`` (a histogram of the tasks picked) and ``curriculum/most_picked_task``
+        (the smallest on ties); step 0, before any demonstration, has no curriculum.
         """
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
         present = ~np.isnan(values).all(axis=1)  # (n, C): a column this step did not have is not logged
         means, maxes = values.mean(axis=1), values.max(axis=1)  # (n, C)
         tags = [f"metrics/{k}" for k in columns]
         extra = [(j, f"teacher/{k}_max") for j, k in enumerate(columns) if k in ("delta", "beta")]
-        later = steps > 0
-        histograms = iter(task_histograms(tasks[later], self.default_bins))
-        picked = iter(_most_picked(tasks[later]).tolist())
-        summaries = []
+        picked = _most_picked(tasks).tolist()
+        w = self.writer
+        edges = np.asarray(w.default_bins)  # TensorBoard's default histogram buckets
+        # Each step's histogram is given only the buckets around its values (one empty bucket on
+        # the left, as TensorBoard keeps it): the same histogram as over all ~1500 edges, whose
+        # empty buckets TensorBoard drops, without a search over all of them at every step.
+        rows = tasks.astype(np.float64)
+        lo = np.searchsorted(edges, rows.min(axis=1, initial=np.inf), side="right") - 1 if rows.size else rows
+        hi = np.searchsorted(edges, rows.max(axis=1, initial=-np.inf), side="right") - 1 if rows.size else rows
         for i, step in enumerate(steps.tolist()):
-            vals = [Summary.Value(tag=tag, simple_value=float(m)) for tag, m, ok in zip(tags, means[i], present[i]) if ok]
-            vals += [Summary.Value(tag=tag, simple_value=float(maxes[i, j])) for j, tag in extra if present[i, j]]
+            for tag, m, ok in zip(tags, means[i].tolist(), present[i].tolist()):
+                if ok:
+                    w.add_scalar(tag, m, step)
+            for j, tag in extra:
+                if present[i, j]:
+                    w.add_scalar(tag, float(maxes[i, j]), step)
             if step > 0:
-                vals.append(Summary.Value(tag="curriculum/task", histo=next(histograms)))
-                vals.append(Summary.Value(tag="curriculum/most_picked_task", simple_value=float(next(picked))))
-            summaries.append((Summary(value=vals), step))
-        self.events.summaries(summaries)
+                w.add_histogram("curriculum/task", rows[i], step, bins=edges[lo[i] - 1: hi[i] + 2])
+                w.add_scalar("curriculum/most_picked_task", float(picked[i]), step)
 
     def add_config(self, text: str, hparams: Mapping[str, float | int | str | bool], final: Mapping[str, float]) -> None:
-        """The config as text (step 0), the hparams plugin's session with the ``final`` metrics as
-        scalars ``hparam/<name>`` (no step), in this run's directory."""
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
+        """The config as text (step 0), and the hparams plugin's session with the ``final`` metrics
+        as scalars ``hparam/<name>``, in this run's directory."""
+        self.writer.add_text("config", "```\n" + text + "\n```", 0)
         metrics = {f"hparam/{k}": float(v) for k, v in final.items()}
-        self.events.summaries([(text_summary("config", "```\n" + text + "\n```"), 0)])
-        self.events.summaries([(s, None) for s in hparams_summaries(dict(hparams), list(metrics))] +
-                              [(Summary(value=[Summary.Value(tag=k, simple_value=v)]), None) for k, v in metrics.items()])
+        hp = {k: v for k, v in hparams.items() if v is not None}
+        self.writer.add_hparams(hp, metrics, run_name=".")  # "." : this directory, not a new run
 
     def add_png(self, tag: str, png: bytes, width: int, height: int, step: int) -> None:
-        """Log an already encoded PNG (the bytes of the figure file: no second render or encoding)."""
-        from tensorboard.compat.proto.summary_pb2 import Summary
+        """Log a PNG file's bytes (the figure as written: no second render)."""
+        from PIL import Image
 
-        image = Summary.Image(height=height, width=width, colorspace=4, encoded_image_string=png)
-        self.events.summaries([(Summary(value=[Summary.Value(tag=tag, image=image)]), step)])
+        with Image.open(io.BytesIO(png)) as im:
+            pixels = np.asarray(im.convert("RGBA"))  # (height, width, 4) uint8, as drawn
+        self.writer.add_image(tag, pixels, step, dataformats="HWC")
 
     def flush(self) -> None:
-        self.events.flush()
+        self.writer.flush()
 
     def close(self) -> None:
-        self.events.close()
-
-
-_CRC_POLY = 0x82F63B78  # CRC-32C (Castagnoli), reflected
-_CRC: dict[str, np.ndarray] = {}
-
-
-def _apply_shift(S: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """The register(s) ``v`` (uint32) after the zero bytes whose map ``S (4, 256)`` tabulates:
-    the map is linear over GF(2), so it is the XOR of its values on ``v``'s four bytes."""
-    return S[0][v & 0xFF] ^ S[1][(v >> 8) & 0xFF] ^ S[2][(v >> 16) & 0xFF] ^ S[3][v >> 24]
-
-
-def _crc_tables(length: int) -> tuple[np.ndarray, np.ndarray]:
-    """``P (L, 256)``: the CRC register's contribution of byte ``b`` followed by ``k`` bytes
-    (``P[k, b]``), and ``Z (L + 1,)``: that of the initial register after ``n`` bytes, for
-    ``L >= length``. The register update ``c -> T[(c ^ b) & 255] ^ (c >> 8)`` is linear over
-    GF(2), so a message's CRC is the XOR of its bytes' contributions. Built by doubling: with
-    ``S_m`` the map of ``m`` zero bytes, rows ``m .. 2m`` are ``S_m`` of rows ``0 .. m`` and
-    ``S_2m = S_m . S_m`` (the maps are kept too: :func:`_crc_long` chains blocks with one)."""
-    have = _CRC.get("P")
-    if have is not None and len(have) >= length:
-        return have, _CRC["Z"]
-    L = 1 << max(10, int(length - 1).bit_length())
-    t = np.arange(256, dtype=np.uint32)
-    for _ in range(8):
-        t = np.where(t & 1, (t >> 1) ^ np.uint32(_CRC_POLY), t >> 1).astype(np.uint32)
-    basis = (np.arange(256, dtype=np.uint32)[None, :] << (8 * np.arange(4, dtype=np.uint32))[:, None]).astype(np.uint32)
-    S = t[basis & 0xFF] ^ (basis >> 8)  # one zero byte
-    P = np.empty((L, 256), dtype=np.uint32)
-    Z = np.empty(2 * L, dtype=np.uint32)
-    P[0], Z[0] = t, 0xFFFFFFFF
-    shifts, m = {}, 1
-    while m < 2 * L:
-        if m < L:
-            P[m: 2 * m] = _apply_shift(S, P[:m])
-        Z[m: 2 * m] = _apply_shift(S, Z[:m])
-        shifts[m] = S
-        S = _apply_shift(S, S)
-        m *= 2
-    _CRC["P"], _CRC["Z"], _CRC["S"] = P, Z[: L + 1], shifts
-    return P, _CRC["Z"]
-
-
-#: Messages longer than this (a figure's PNG, the config) are cut into blocks of this many bytes, each block's
-#: contribution found as above and the blocks chained (:func:`_crc_long`): the tables stay small.
-_CRC_BLOCK = 1024
-
-
-def _crc_long(message: bytes) -> int:
-    """CRC-32C (unmasked) of a long message: each block's contribution in one pass, then chained,
-    ``acc -> shift(acc) ^ X_j``, starting from the initial register's contribution after the first block."""
-    B, n = _CRC_BLOCK, len(message)
-    m = -(-n // B)
-    first = n - (m - 1) * B  # the first block takes the remainder
-    P, Z = _crc_tables(B)
-    pos = np.arange(n)
-    block_end = np.where(pos < first, first, first + ((pos - first) // B + 1) * B)
-    starts = np.concatenate([[0], first + B * np.arange(m - 1)]).astype(np.int64)
-    X = np.bitwise_xor.reduceat(P[block_end - 1 - pos, np.frombuffer(message, dtype=np.uint8)], starts).tolist()
-    S = _CRC["S"][B].tolist()  # the map of B zero bytes
-    acc = int(Z[first]) ^ X[0]
-    for x in X[1:]:
-        acc = S[0][acc & 255] ^ S[1][acc >> 8 & 255] ^ S[2][acc >> 16 & 255] ^ S[3][acc >> 24] ^ x
-    return acc ^ 0xFFFFFFFF
-
-
-def masked_crc32c_many(chunks: Sequence[bytes]) -> np.ndarray:
-    """TensorFlow's masked CRC-32C of every chunk (``(n,)`` uint32), as
-    ``tensorboard.compat.tensorflow_stub.pywrap_tensorflow.masked_crc32c`` computes it one by one."""
-    n = np.array([len(c) for c in chunks], dtype=np.int64)
-    crc = np.zeros(len(n), dtype=np.uint32)  # an empty chunk's CRC is 0
-    short = np.flatnonzero((n > 0) & (n <= _CRC_BLOCK))
-    if short.size:
-        lengths = n[short]
-        P, Z = _crc_tables(int(lengths.max()))
-        data = np.frombuffer(b"".join(chunks[i] for i in short.tolist()), dtype=np.uint8)
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        ends = np.repeat(starts + lengths, lengths)  # each byte's message end
-        from_end = ends - 1 - np.arange(len(data))  # bytes after it in its message
-        crc[short] = np.bitwise_xor.reduceat(P[from_end, data], starts) ^ Z[lengths] ^ np.uint32(0xFFFFFFFF)
-    for i in np.flatnonzero(n > _CRC_BLOCK).tolist():
-        crc[i] = _crc_long(chunks[i])
-    return (((crc >> 15) | (crc << 17)) + np.uint32(0xA282EAD8)).astype(np.uint32)
-
-
-def frame_records(records: Sequence[bytes]) -> bytes:
-    """The TFRecord bytes of ``records``: per record its length (uint64), the length's masked
-    CRC-32C, the data and the data's masked CRC-32C (little-endian), as TensorBoard writes them."""
-    heads = [struct.pack("<Q", len(r)) for r in records]
-    crcs = masked_crc32c_many([*heads, *records]).tolist()
-    m = len(records)
-    return b"".join(h + struct.pack("<I", crcs[i]) + r + struct.pack("<I", crcs[m + i])
-                    for i, (h, r) in enumerate(zip(heads, records)))
+        self.writer.close()
 
 
 def _most_picked(tasks: np.ndarray) -> np.ndarray:
@@ -591,40 +398,6 @@ def _most_picked(tasks: np.ndarray) -> np.ndarray:
     counts = np.zeros((len(t), int(t.max()) + 1), dtype=np.int64)
     np.add.at(counts, (np.arange(len(t))[:, None], t), 1)
     return counts.argmax(axis=1)
-
-
-def task_histograms(tasks: np.ndarray, bins: Sequence[float]) -> list:
-    """One TensorBoard ``HistogramProto`` per row of ``tasks (n, R)``, with the ``bins`` edges.
-
-    The same protos as ``torch.utils.tensorboard.summary.histogram`` builds row by row (its
-    ``np.histogram`` over ~1500 edges was most of a block's logging time), from one bin search
-    for the whole block: per row, the buckets from the one before the first filled bin to the last
-    filled bin, each with its right edge.
-    """
-    from tensorboard.compat.proto.summary_pb2 import HistogramProto
-
-    if tasks.size == 0:
-        return []
-    edges = np.asarray(bins, dtype=np.float64)
-    values = tasks.astype(np.float64)
-    if values.min() < edges[0] or values.max() > edges[-1]:  # not the car world's case
-        from torch.utils.tensorboard.summary import make_histogram
-
-        return [make_histogram(v, bins) for v in values]
-    # np.histogram's bins are [e_i, e_{i+1}), the last one closed on the right.
-    index = np.minimum(np.searchsorted(edges, values, side="right") - 1, len(edges) - 2)  # (n, R)
-    lo, hi = index.min(axis=1), index.max(axis=1)
-    sums, squares = values.sum(axis=1), np.einsum("ij,ij->i", values, values)
-    mins, maxs = values.min(axis=1), values.max(axis=1)
-    limits: dict[tuple[int, int], list[float]] = {}  # right edges: bucket a-1's is e_a, ..., bucket b's is e_{b+1}
-    out = []
-    for i, (a, b) in enumerate(zip(lo.tolist(), hi.tolist())):
-        if (a, b) not in limits:
-            limits[a, b] = edges[a: b + 2].tolist()
-        counts = np.bincount(index[i] - (a - 1), minlength=b - a + 2)  # the empty bucket left of the first, a .. b
-        out.append(HistogramProto(min=mins[i], max=maxs[i], num=values.shape[1], sum=sums[i], sum_squares=squares[i],
-                                  bucket_limit=limits[a, b], bucket=counts.tolist()))
-    return out
 
 
 def tensorboard_last_step(log_dir: str) -> int:

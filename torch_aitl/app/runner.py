@@ -32,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..config import LoggingConfig
 from ..experiment import Experiment, build_experiment, build_world, run_batched
+from .figures import FigureDrawer
 from .records import MetricsLog, TensorBoardLog, format_header, format_rows, tensorboard_last_step
 
 __all__ = ["CHECKPOINT", "RESUME_OVERRIDABLE", "Interrupted", "save_checkpoint", "load_checkpoint",
@@ -493,10 +494,16 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
         return prepared[1]
     _, cfgs, state = prepared
     started = time.perf_counter() if started is None else started
-    return _run_many(cfgs, out_dirs, state, started, {} if shared is None else shared)
+    figures = any(bool((c.get("logging", {}) or {}).get("figures", True)) for c in cfgs)
+    drawer = FigureDrawer() if figures else None  # imports matplotlib while the run teaches
+    try:
+        return _run_many(cfgs, out_dirs, state, started, {} if shared is None else shared, drawer)
+    finally:
+        if drawer is not None:
+            drawer.close()
 
 
-def _run_many(cfgs, out_dirs, state, started, shared: dict) -> list[dict[str, Any]]:
+def _run_many(cfgs, out_dirs, state, started, shared: dict, drawer: FigureDrawer | None) -> list[dict[str, Any]]:
     # shared: build_experiment's sharing (the world first: sized before anything else is built)
     check_memory(cfgs, [build_world(c, shared=shared) for c in cfgs])
     if state is not None:
@@ -575,10 +582,8 @@ def _run_many(cfgs, out_dirs, state, started, shared: dict) -> list[dict[str, An
         job.outcome()
         figures = None
         if job.figures:
-            from .plots import draw  # matplotlib: only for runs that draw
-
             requests = _figure_requests(job.out_dir, job.exp, job.log)
-            figures = requests, [draw(r) for r in requests]
+            figures = requests, drawer.draw(requests)
         summaries.append(job.finish(loop_seconds, figures))
     return summaries
 
