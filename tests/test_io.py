@@ -95,7 +95,7 @@ def test_optional_terminal_defaults_to_none(tmp_path):
         (lambda a: a.update(initial=a["initial"][:3]), r"initial: expected shape \(4,\)"),
         (lambda a: a.update(terminal=np.ones(5, dtype=bool)), r"terminal: expected a boolean mask of shape \(4,\)"),
         (lambda a: a.update(transitions=a["transitions"] * 0.9), r"transitions\[0, 0\] sums to 0.9, expected 1"),
-        (lambda a: a.update(gamma=np.float64(1.0)), r"gamma: expected a discount in \[0, 1\)"),
+        (lambda a: a.update(gamma=np.float64(1.5)), r"gamma: expected a discount in \[0, 1\]"),
         (lambda a: a.update(features=a["features"].astype(np.complex128)), r"`features` has dtype complex128"),
         (lambda a: a.update(terminal=np.array(["a", "b", "c", "d"])), r"`terminal` has dtype <U1, expected boolean"),
     ],

@@ -164,7 +164,7 @@ def test_nonfinite_features_named(bad):
         TabularMDP(T, phi, 0.9, p0)
 
 
-@pytest.mark.parametrize("gamma", [-0.1, 1.0, 1.5, float("nan"), "abc", None])
+@pytest.mark.parametrize("gamma", [-0.1, 1.0000001, 1.5, float("nan"), "abc", None])
 def test_gamma_outside_unit_interval(gamma):
     with pytest.raises(ValueError, match=r"^gamma: expected"):
         TabularMDP(**_kwargs(gamma=gamma))

@@ -133,14 +133,26 @@ def _successors(mdp: TabularMDP) -> tuple[Tensor, Tensor]:
 
 
 def _check_rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, horizon: int, generator, uniforms,
-                   rows: int | None = None) -> tuple[Tensor, Tensor]:
+                   rows: int | None = None, time_indexed: bool = False) -> tuple[Tensor, Tensor]:
     """The validated ``starts (N,)`` and ``uniforms (N, horizon, 2)`` (drawn from ``generator`` if not given)."""
     starts = torch.as_tensor(starts, device=mdp.device).long().reshape(-1)
     N = starts.shape[0]
     if horizon < 1:
         raise ValueError(f"horizon: expected >= 1, got {horizon}")
-    if policy.shape[-2:] != (mdp.num_states, mdp.num_actions) or policy.dim() not in (2, 3):
-        raise ValueError(f"policy: expected (S, A) or (N, S, A) with S, A = {mdp.num_states}, {mdp.num_actions}, got {tuple(policy.shape)}")
+    S, A = mdp.num_states, mdp.num_actions
+    shape = tuple(policy.shape)
+    if time_indexed:
+        if policy.dim() not in (3, 4) or shape[-3:] != (horizon, S, A):
+            raise ValueError(f"policy: with time_indexed=True expected (H, S, A) or (N, H, S, A) with (H, S, A) = "
+                             f"({horizon}, {S}, {A}), got {shape}")
+        if policy.dim() == 4 and shape[0] != (N if rows is None else rows):
+            raise ValueError(f"policy: batched time-indexed policy must have one row per start ({N}), got {shape[0]}")
+        policy = policy[0] if policy.dim() == 3 else policy[:, 0]  # the checks below are per time step
+    elif policy.dim() == 4 and shape[-2:] == (S, A):
+        raise ValueError(f"policy: expected a stationary (S, A) or (N, S, A) = (N, {S}, {A}) policy, got {shape}, "
+                         "which looks time-indexed (N, H, S, A); pass time_indexed=True")
+    if policy.shape[-2:] != (S, A) or policy.dim() not in (2, 3):
+        raise ValueError(f"policy: expected (S, A) or (N, S, A) with S, A = {S}, {A}, got {shape}")
     if policy.dim() == 3 and policy.shape[0] != (N if rows is None else rows):
         raise ValueError(f"policy: batched policy must have one row per start ({N}), got {policy.shape[0]}")
     if N and (starts.min() < 0 or starts.max() >= mdp.num_states):
@@ -153,7 +165,7 @@ def _check_rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, horizon: int
 
 
 def _rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, uniforms: Tensor, *, keep: bool, counts: bool,
-             which: Tensor | None = None) -> tuple[Demonstrations | None, Tensor | None]:
+             which: Tensor | None = None, time_indexed: bool = False) -> tuple[Demonstrations | None, Tensor | None]:
     """The sampling loop (over time only): the trajectories (if ``keep``) and their discounted feature
     counts ``(N, d)`` accumulated step by step (if ``counts``).
 
@@ -166,10 +178,13 @@ def _rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, uniforms: Tensor, 
     N, H = uniforms.shape[:2]
     S, A = mdp.num_states, mdp.num_actions
     dev, dt = mdp.device, mdp.dtype
-    ptab = _table(policy)  # (S, A + 1) or (P S, A + 1): row p * S + s
+    ptab = _table(policy)  # (S, A + 1) or (P S, A + 1): row p * S + s; time-indexed (P H S, A + 1): (p H + t) S + s
     offset = None
-    if policy.dim() == 3:
-        offset = (torch.arange(N, device=dev) if which is None else which.to(dev).long()) * S
+    batched = policy.dim() == (4 if time_indexed else 3)
+    if batched:
+        offset = (torch.arange(N, device=dev) if which is None else which.to(dev).long()) * (S * (H if time_indexed else 1))
+    elif time_indexed:
+        offset = torch.zeros(N, dtype=torch.long, device=dev)
     succ, probs = _successors(mdp)  # (S A, K)
     K = succ.shape[-1]
     succ, ttab = succ.reshape(-1), _table(probs)  # (S A K,), (S A, K + 1)
@@ -192,7 +207,8 @@ def _rollout(mdp: TabularMDP, policy: Tensor, starts: Tensor, uniforms: Tensor, 
         if counts:  # the weight gamma^t (0 once stopped) times phi(s_t): discounted_feature_counts' products, in order
             f = phi.index_select(0, s)
             mu = mu.add_(f.mul_((disc[t] * alive.to(dt)).unsqueeze(-1) if ends else disc[t]))
-        a = _draw(ptab, s if offset is None else offset + s, uniforms[:, t, 0])
+        row = s if offset is None else (offset + s if not time_indexed else offset + (t * S) + s)
+        a = _draw(ptab, row, uniforms[:, t, 0])
         sa = torch.add(a, s, alpha=A)
         j = _draw(ttab, sa, uniforms[:, t, 1])
         s_next = succ.index_select(0, torch.add(j, sa, alpha=K))
@@ -219,11 +235,16 @@ def sample_trajectories(
     horizon: int,
     generator: torch.Generator | None = None,
     uniforms: Tensor | None = None,
+    time_indexed: bool = False,
 ) -> Demonstrations:
     """Sample one trajectory per start state, all at once (a loop over time only).
 
     Args:
-        policy: ``(S, A)``, or ``(N, S, A)`` with one policy per trajectory.
+        policy: ``(S, A)``, or ``(N, S, A)`` with one policy per trajectory; with
+            ``time_indexed=True`` a non-stationary ``(H, S, A)`` or ``(N, H, S, A)`` policy,
+            ``H = horizon`` (step ``t`` acts by ``policy[..., t, :, :]``; e.g.
+            ``soft_value_iteration(mdp, r, horizon=H).policy``). A shape that does not match
+            ``time_indexed`` is a ``ValueError`` naming both.
         starts: ``(N,)`` start state indices.
         horizon: maximum number of (state, action) pairs; trajectories stop earlier at terminals.
         generator: seeded generator for the uniforms (ignored when ``uniforms`` is given).
@@ -232,8 +253,8 @@ def sample_trajectories(
     Returns:
         :class:`Demonstrations` with ``N`` trajectories.
     """
-    starts, uniforms = _check_rollout(mdp, policy, starts, horizon, generator, uniforms)
-    demos, _ = _rollout(mdp, policy, starts, uniforms, keep=True, counts=False)
+    starts, uniforms = _check_rollout(mdp, policy, starts, horizon, generator, uniforms, time_indexed=time_indexed)
+    demos, _ = _rollout(mdp, policy, starts, uniforms, keep=True, counts=False, time_indexed=time_indexed)
     return demos
 
 
@@ -247,6 +268,7 @@ def sample_feature_counts(
     uniforms: Tensor | None = None,
     which: Tensor | None = None,
     keep: bool = False,
+    time_indexed: bool = False,
 ) -> tuple[Tensor, Demonstrations | None]:
     """:func:`sample_trajectories` and :func:`discounted_feature_counts` in one pass, without storing
     the trajectories unless ``keep``: the same draws (trajectory for trajectory) and the same counts.
@@ -260,20 +282,22 @@ def sample_feature_counts(
             (``which (N,)``; default: ``P = N`` and row ``n``).
         starts, horizon, generator, uniforms: as for :func:`sample_trajectories`.
         keep: also return the trajectories (else ``None``).
+        time_indexed: the policy is non-stationary, ``(H, S, A)`` or ``(P, H, S, A)`` (as for
+            :func:`sample_trajectories`).
 
     Returns:
         ``mu (N, d)`` and the :class:`Demonstrations` (or ``None``).
     """
     if which is not None:
         which = torch.as_tensor(which, device=mdp.device).long().reshape(-1)
-        if policy.dim() != 3 or which.shape[0] != torch.as_tensor(starts, device=mdp.device).reshape(-1).shape[0]:
+        if policy.dim() != (4 if time_indexed else 3) or which.shape[0] != torch.as_tensor(starts, device=mdp.device).reshape(-1).shape[0]:
             raise ValueError(f"which: expected one policy row (N,) per start with a policy (P, S, A), "
                              f"got which {tuple(which.shape)} and policy {tuple(policy.shape)}")
         if which.numel() and (which.min() < 0 or which.max() >= policy.shape[0]):
             raise ValueError(f"which: policy rows must lie in [0, {policy.shape[0]})")
     starts, uniforms = _check_rollout(mdp, policy, starts, horizon, generator, uniforms,
-                                      rows=None if which is None else policy.shape[0])
-    demos, mu = _rollout(mdp, policy, starts, uniforms, keep=keep, counts=True, which=which)
+                                      rows=None if which is None else policy.shape[0], time_indexed=time_indexed)
+    demos, mu = _rollout(mdp, policy, starts, uniforms, keep=keep, counts=True, which=which, time_indexed=time_indexed)
     return mu, demos
 
 

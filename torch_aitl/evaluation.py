@@ -43,7 +43,7 @@ from .linsolve import report as _report
 __all__ = [
     "ConvergenceError", "METHODS", "choose_method", "default_tol", "krylov_tol", "solve_forward", "solve_transposed",
     "feature_expectations", "policy_reward", "policy_value", "state_occupancies", "occupancy_from",
-    "finite_horizon_occupancy",
+    "finite_horizon_occupancy", "finite_horizon_solve", "check_policy",
 ]
 
 #: Largest dense-form MDP that ``"auto"`` solves by dense LU (and the size up to which callers
@@ -109,10 +109,17 @@ def _needs_grad(*tensors: Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
+#: Sweeps of the Neumann series allowed at ``gamma = 1`` (on a proper MDP its error shrinks by the
+#: spectral radius of ``P_pi``, which no bound of the discount gives).
+UNDISCOUNTED_MAX_ITER = 100_000
+
+
 def _max_iter(gamma: float, tol: float) -> int:
     # The Neumann series error shrinks by gamma per step; add slack for the start-up transient.
     if gamma == 0.0:
         return 2
+    if gamma >= 1.0:
+        return UNDISCOUNTED_MAX_ITER
     return int(math.ceil(math.log(tol) / math.log(gamma))) + 100
 
 
@@ -152,6 +159,8 @@ def solve_forward(
         ``(..., S, k)``.
     """
     gamma = mdp.gamma
+    if gamma == 1.0:  # the system (I - P_pi) X = rhs is singular on an improper MDP
+        mdp.check_proper("policy evaluation at gamma = 1")
     chosen = choose_method(mdp, method)
     if chosen in ("gmres", "splu"):
         batch = broadcast_batch(policy.shape[:-2], rhs.shape[:-2])
@@ -213,6 +222,8 @@ def solve_transposed(
         ``(..., S)``.
     """
     gamma = mdp.gamma
+    if gamma == 1.0:
+        mdp.check_proper("occupancies at gamma = 1")
     chosen = choose_method(mdp, method)
     if chosen in ("gmres", "splu"):
         batch = broadcast_batch(policy.shape[:-2], rhs.shape[:-1])
@@ -250,17 +261,64 @@ def solve_transposed(
     return Y
 
 
-def feature_expectations(mdp: TabularMDP, policy: Tensor, *, method: str = "auto", tol: float | None = None) -> Tensor:
-    """Exact discounted feature expectations ``mu^{pi, s}`` for every start state at once.
+def check_policy(mdp: TabularMDP, policy: Tensor, horizon: int | None, name: str = "policy") -> None:
+    """Raise ``ValueError`` naming ``name`` and both shapes unless ``policy`` is stationary ``(..., S, A)``
+    (``horizon=None``) or time-indexed ``(..., H, S, A)`` with ``H = horizon``."""
+    S, A = mdp.num_states, mdp.num_actions
+    shape = tuple(policy.shape)
+    if horizon is None:
+        if policy.dim() < 2 or shape[-2:] != (S, A):
+            raise ValueError(f"{name}: expected a stationary (..., S, A) = (..., {S}, {A}) policy, got {shape}")
+        return
+    if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
+        raise ValueError(f"horizon: expected a positive number of steps (or None for infinite), got {horizon!r}")
+    if policy.dim() < 3 or shape[-3:] != (horizon, S, A):
+        raise ValueError(f"{name}: with horizon={horizon} expected a time-indexed (..., H, S, A) = (..., {horizon}, {S}, "
+                         f"{A}) policy, got {shape}" + (" (a stationary policy? pass horizon=None)" if shape[-2:] == (S, A)
+                                                       and (policy.dim() < 3 or shape[-3] != horizon) else ""))
 
-    ``mu^{pi, s} = phi(s) + gamma sum_a pi(a|s) sum_s' T(s'|s,a) mu^{pi, s'}`` (terminal: 0).
+
+def finite_horizon_solve(mdp: TabularMDP, policy: Tensor, rhs: Tensor) -> Tensor:
+    """``X_0`` of ``X_H = 0``, ``X_t = rhs_t + gamma P_{pi_t} X_{t+1}``: sums over the ``H`` steps of a
+    time-indexed policy (terminal rows 0), from every start state.
 
     Args:
-        policy: ``(..., S, A)``.
+        policy: ``(..., H, S, A)``.
+        rhs: ``(..., H, S, k)``, what each step adds (``rhs_t``), broadcast against the policy.
+
+    Returns:
+        ``(..., S, k)``. Differentiable (autograd through the ``H`` steps).
+    """
+    weight = policy * mdp.nonterminal[:, None]
+    X = None
+    for t in range(policy.shape[-3] - 1, -1, -1):
+        r_t = rhs[..., t, :, :]
+        if X is None:
+            X = r_t
+            continue
+        nxt = mdp.expect_next(X.transpose(-1, -2))  # (..., k, S, A)
+        X = r_t + mdp.gamma * (nxt * weight[..., t, :, :].unsqueeze(-3)).sum(-1).transpose(-1, -2)
+    return X.expand(*broadcast_batch(policy.shape[:-3], rhs.shape[:-3]), *X.shape[-2:])
+
+
+def feature_expectations(mdp: TabularMDP, policy: Tensor, *, method: str = "auto", tol: float | None = None,
+                         horizon: int | None = None) -> Tensor:
+    """Exact discounted feature expectations ``mu^{pi, s}`` for every start state at once.
+
+    ``mu^{pi, s} = phi(s) + gamma sum_a pi(a|s) sum_s' T(s'|s,a) mu^{pi, s'}`` (terminal: 0). With
+    ``horizon=H`` the sum of the first ``H`` steps, ``sum_{t<H} gamma^t E[phi(s_t) | s_0 = s]``, of a
+    time-indexed policy (any ``gamma`` in ``[0, 1]``).
+
+    Args:
+        policy: ``(..., S, A)``; with ``horizon=H``, ``(..., H, S, A)`` (ValueError otherwise).
 
     Returns:
         ``(..., S, d)``.
     """
+    check_policy(mdp, policy, horizon)
+    if horizon is not None:
+        phi = mdp.features_masked
+        return finite_horizon_solve(mdp, policy, phi.expand(int(horizon), *phi.shape))
     return solve_forward(mdp, policy, mdp.features_masked, method=method, tol=tol)
 
 
@@ -279,17 +337,26 @@ def policy_reward(mdp: TabularMDP, policy: Tensor, reward: Tensor, *, state_acti
 
 
 def policy_value(
-    mdp: TabularMDP, policy: Tensor, reward: Tensor, *, state_action: bool = False, method: str = "auto"
+    mdp: TabularMDP, policy: Tensor, reward: Tensor, *, state_action: bool = False, method: str = "auto",
+    horizon: int | None = None,
 ) -> Tensor:
     """Plain (not soft) state values ``V^{pi, s}`` of ``pi`` under ``reward``, every start state.
 
     Args:
-        policy: ``(..., S, A)``.
+        policy: ``(..., S, A)``; with ``horizon=H``, a time-indexed ``(..., H, S, A)`` (the
+            value of its ``H`` steps).
         reward: ``(..., S)`` or ``(..., S, A)`` with ``state_action=True``.
 
     Returns:
         ``(..., S)``.
     """
+    check_policy(mdp, policy, horizon)
+    if horizon is not None:
+        if state_action:  # r_t(s) = sum_a pi_t(a|s) r(s, a): (..., H, S)
+            r_t = policy_reward(mdp, policy, reward.unsqueeze(-3), state_action=True)
+        else:
+            r_t = (reward * mdp.nonterminal).unsqueeze(-2).expand(*reward.shape[:-1], int(horizon), mdp.num_states)
+        return finite_horizon_solve(mdp, policy, r_t.unsqueeze(-1)).squeeze(-1)
     r = policy_reward(mdp, policy, reward, state_action=state_action)
     return solve_forward(mdp, policy, r.unsqueeze(-1), method=method).squeeze(-1)
 
@@ -312,19 +379,27 @@ def state_occupancies(mdp: TabularMDP, policy: Tensor) -> Tensor:
 
 
 def occupancy_from(
-    mdp: TabularMDP, policy: Tensor, start: Tensor, *, method: str = "auto", tol: float | None = None
+    mdp: TabularMDP, policy: Tensor, start: Tensor, *, method: str = "auto", tol: float | None = None,
+    horizon: int | None = None,
 ) -> Tensor:
     """Discounted state occupancy ``sum_s start(s) rho^{pi, s}`` from a start distribution.
 
-    Scales to large ``S`` (no ``(S, S)`` matrix with ``method="iterative"``).
+    Scales to large ``S`` (no ``(S, S)`` matrix with ``method="iterative"``). With ``horizon=H``,
+    the occupancy of the first ``H`` steps of a time-indexed policy, ``sum_{t<H} gamma^t D_t``
+    (:func:`finite_horizon_occupancy`; terminal states 0).
 
     Args:
-        policy: ``(..., S, A)``.
+        policy: ``(..., S, A)``; with ``horizon=H``, ``(..., H, S, A)``.
         start: ``(..., S)`` start weights (a distribution, or a one-hot start state).
 
     Returns:
         ``(..., S)``.
     """
+    check_policy(mdp, policy, horizon)
+    if horizon is not None:
+        D = finite_horizon_occupancy(mdp, policy, start)[..., :-1, :]  # (..., H, S)
+        disc = mdp.gamma ** torch.arange(int(horizon), dtype=D.dtype, device=D.device)
+        return (disc.unsqueeze(-1) * D).sum(-2) * mdp.nonterminal
     return solve_transposed(mdp, policy, start * mdp.nonterminal, method=method, tol=tol) * mdp.nonterminal
 
 

@@ -34,7 +34,16 @@ import torch
 
 Tensor = torch.Tensor
 
-__all__ = ["TabularMDP", "Tensor", "as_tensor", "broadcast_batch"]
+__all__ = ["TabularMDP", "Tensor", "as_tensor", "broadcast_batch", "probability_atol"]
+
+
+def probability_atol(dtype: torch.dtype) -> float:
+    """How far from 1 a row of probabilities made in ``dtype`` may sum (its rounding, with room).
+
+    A table is checked at the precision it was *made* in: rows of a float32 table (seals' random
+    MDPs are off 1 by up to 3e-8) stay valid when the MDP is stored in float64.
+    """
+    return 1e-4 if dtype in (torch.float16, torch.bfloat16, torch.float32) else 1e-8
 
 
 def as_tensor(x: Any, name: str, *, dtype: torch.dtype | None = None, device=None) -> Tensor:
@@ -67,6 +76,16 @@ def broadcast_batch(a: tuple, b: tuple) -> tuple:
     return tuple(out)
 
 
+def _made_in(table: Any, default: torch.dtype) -> torch.dtype:
+    """The floating dtype ``table`` (a tensor or an array) was made in; ``default`` for anything else."""
+    dt = getattr(table, "dtype", None)
+    if isinstance(dt, torch.dtype):
+        return dt if dt.is_floating_point else default
+    if isinstance(dt, np.dtype) and dt.kind == "f":
+        return {2: torch.float16, 4: torch.float32}.get(dt.itemsize, torch.float64)
+    return default
+
+
 def _check_probabilities(p: Tensor, name: str, *, atol: float) -> None:
     if not torch.isfinite(p).all():
         idx = tuple(torch.nonzero(~torch.isfinite(p))[0].tolist())
@@ -83,7 +102,9 @@ class TabularMDP:
         transitions: ``(S, A, S')`` with ``transitions[s, a, s'] = T(s' | s, a)``; or ``None``
             when the sparse form ``next_states`` / ``next_probs`` is given instead.
         features: ``(S, d)`` state features ``phi(s)``.
-        gamma: discount in ``[0, 1)``.
+        gamma: discount in ``[0, 1]``. ``gamma = 1`` (undiscounted) has finite values on any
+            finite horizon, and on the infinite horizon only when the MDP is proper
+            (:meth:`check_proper`, which the infinite-horizon solvers call).
         initial: ``(S,)`` start distribution ``P0``.
         terminal: optional boolean ``(S,)`` mask of absorbing zero-value states.
         next_states: ``(S, A, K)`` integer successor indices (sparse form).
@@ -91,11 +112,17 @@ class TabularMDP:
         dtype: float dtype to store everything in (default: that of ``features`` if floating,
             else ``torch.get_default_dtype()``).
         device: device to store everything on (default: that of ``features``).
+        atol: how far from 1 a row of ``T`` (and ``initial``) may sum; default
+            :func:`probability_atol` of the coarser of the dtype the table was given in and the
+            one it is stored in.
+        renormalize: divide every row of ``T`` and ``initial`` by its sum after the check (rows
+            off 1 within ``atol``, e.g. a float32 table stored in float64, then sum to 1 in the
+            stored dtype). Off by default: nothing is changed silently.
 
     Raises:
         ValueError: naming the field, for wrong shapes, invalid probabilities, rows of ``T``
             that do not sum to 1 (naming ``(s, a)`` and the sum), non-finite features, gamma
-            outside ``[0, 1)``, or an initial distribution that is negative or does not sum to 1.
+            outside ``[0, 1]``, or an initial distribution that is negative or does not sum to 1.
     """
 
     def __init__(
@@ -111,6 +138,7 @@ class TabularMDP:
         dtype: torch.dtype | None = None,
         device: Any = None,
         atol: float | None = None,
+        renormalize: bool = False,
     ) -> None:
         if features is None:
             raise ValueError("features: required, an (S, d) array of state features")
@@ -129,14 +157,16 @@ class TabularMDP:
         if not torch.isfinite(feats).all():
             s, k = torch.nonzero(~torch.isfinite(feats))[0].tolist()
             raise ValueError(f"features[{s}, {k}] is {feats[s, k].item()}: features must be finite (no NaN/inf)")
-        if atol is None:
-            atol = 1e-4 if dtype in (torch.float16, torch.bfloat16, torch.float32) else 1e-8
 
         if (transitions is None) == (next_states is None):
             raise ValueError(
                 "transitions: give exactly one of a dense (S, A, S) `transitions` tensor or the sparse pair "
                 "`next_states` / `next_probs` (each (S, A, K))"
             )
+        made_in = _made_in(transitions if transitions is not None else next_probs, dtype)
+        if atol is None:  # the coarser of the precision it was made in and the one it is stored in
+            atol = max(probability_atol(made_in), probability_atol(dtype))
+            made_in = made_in if probability_atol(made_in) >= probability_atol(dtype) else dtype
         if transitions is not None:
             T = as_tensor(transitions, "transitions", dtype=dtype, device=device)
             if T.dim() != 3 or T.shape[0] != S or T.shape[2] != S:
@@ -174,7 +204,13 @@ class TabularMDP:
         if bad.any():
             s, a = torch.nonzero(bad)[0].tolist()
             field = "transitions" if transitions is not None else "next_probs"
-            raise ValueError(f"{field}[{s}, {a}] sums to {row_sums[s, a].item():.10g}, expected 1")
+            raise ValueError(f"{field}[{s}, {a}] sums to {row_sums[s, a].item():.10g}, expected 1 (within {atol:g}, "
+                             f"the tolerance of {made_in}; pass atol= to change it)")
+        if renormalize:
+            if self.transitions is not None:
+                self.transitions = T / row_sums.unsqueeze(-1)
+            else:
+                self.next_probs = P / row_sums.unsqueeze(-1)
         self.num_actions = int(row_sums.shape[1])
         if self.num_actions == 0:
             raise ValueError("transitions: expected at least one action, got A = 0")
@@ -182,9 +218,9 @@ class TabularMDP:
         try:
             gamma = float(gamma)
         except (TypeError, ValueError) as err:
-            raise ValueError(f"gamma: expected a number in [0, 1), got {gamma!r}") from err
-        if not (0.0 <= gamma < 1.0):
-            raise ValueError(f"gamma: expected a discount in [0, 1), got {gamma}")
+            raise ValueError(f"gamma: expected a number in [0, 1], got {gamma!r}") from err
+        if not (0.0 <= gamma <= 1.0):
+            raise ValueError(f"gamma: expected a discount in [0, 1], got {gamma}")
 
         if initial is None:
             raise ValueError(f"initial: required, an ({S},) start distribution")
@@ -195,6 +231,8 @@ class TabularMDP:
             raise ValueError("initial: start probabilities must be finite and >= 0")
         if abs(p0.sum().item() - 1.0) > atol:
             raise ValueError(f"initial: sums to {p0.sum().item():.10g}, expected 1")
+        if renormalize:
+            p0 = p0 / p0.sum()
 
         if terminal is None:
             term = torch.zeros(S, dtype=torch.bool, device=device)
@@ -403,6 +441,65 @@ class TabularMDP:
             alive = nxt
         self._depth = depth
         self._state_depth = depth_of if depth is not None else None
+
+    def _stays_within(self, mask: Tensor) -> Tensor:
+        """``(S, A)`` bool: whether every successor of ``(s, a)`` with positive probability is in ``mask``."""
+        if self.transitions is not None:
+            return ~((self.transitions > 0) & ~mask).any(-1)
+        return ~((self.next_probs > 0) & ~mask[self.next_states]).any(-1)
+
+    @torch.no_grad()
+    def improper_states(self) -> Tensor:
+        """``(S,)`` bool: the non-terminal states from which some policy never reaches a terminal state.
+
+        The largest set ``X`` of non-terminal states in which every state has an action whose
+        successors all lie in ``X`` (removing, until none is left, states whose every action can
+        leave it). Empty exactly when the MDP is *proper*: every policy reaches a terminal state
+        with probability 1, so undiscounted (``gamma = 1``) values are finite on the infinite
+        horizon. A bounded :attr:`depth` implies it. Cached.
+        """
+        if "_improper" not in self.__dict__:
+            X = ~self.terminal
+            if self.depth is not None:
+                X = torch.zeros_like(X)
+            while bool(X.any()):
+                keep = X & self._stays_within(X).any(-1)
+                if torch.equal(keep, X):
+                    break
+                X = keep
+            self._improper = X
+        return self._improper
+
+    def check_proper(self, what: str = "gamma = 1 on an infinite horizon") -> None:
+        """Raise ``ValueError`` unless the MDP is proper (:meth:`improper_states` is empty).
+
+        The message names a state, an action that keeps every trajectory away from the terminal
+        states, and the cycle that trajectories then run around.
+        """
+        if self.__dict__.get("_proper"):
+            return
+        X = self.improper_states()
+        if not bool(X.any()):
+            self._proper = True
+            return
+        stay = self._stays_within(X) & X[:, None]  # (S, A): actions that never leave X
+        s0 = int(torch.nonzero(X)[0])
+        path, seen, s = [], {}, s0
+        while s not in seen:  # follow one kept action and its first successor until a state repeats
+            seen[s] = len(path)
+            path.append(s)
+            a = int(torch.nonzero(stay[s])[0])
+            if self.transitions is not None:
+                s = int(torch.nonzero(self.transitions[s, a] > 0)[0])
+            else:
+                s = int(self.next_states[s, a][self.next_probs[s, a] > 0][0])
+        cycle = path[seen[s]:] + [s]
+        a0 = int(torch.nonzero(stay[s0])[0])
+        raise ValueError(
+            f"{what}: the MDP is not proper (values would be infinite): from state {s0}, action {a0} (and a policy "
+            f"that keeps to such actions) never reaches a terminal state, running around the cycle "
+            f"{' -> '.join(map(str, cycle))}; use a finite horizon, gamma < 1, or make those states reach a terminal state"
+        )
 
     def deterministic_successors(self) -> Tensor | None:
         """``(S*A,)`` the single successor of every ``(s, a)`` when the sparse form is deterministic, else ``None``."""

@@ -71,6 +71,8 @@ class SoftVIResult:
         iterations: number of Bellman backups run.
         newton_steps: Newton steps (linear solves) of soft policy iteration; 0 for value
             iteration and the exact paths (bounded depth, ``horizon``).
+        horizon: ``H`` for the time-indexed solution of ``horizon=H`` (then ``V`` is
+            ``(..., H, S)`` and the others ``(..., H, S, A)``), ``None`` for the stationary one.
     """
 
     V: Tensor
@@ -79,6 +81,7 @@ class SoftVIResult:
     log_policy: Tensor
     iterations: int
     newton_steps: int = 0
+    horizon: int | None = None
 
 
 def _state_action_reward(mdp: TabularMDP, reward: Tensor, state_action: bool) -> Tensor:
@@ -420,7 +423,48 @@ def _finite_horizon(mdp: TabularMDP, r_sa: Tensor, horizon: int) -> SoftVIResult
         Q = torch.stack(Qs[::-1], dim=-3)  # (..., H, S, A)
         log_policy = torch.log_softmax(Q, dim=-1)
     V = torch.stack(Vs[::-1], dim=-2)  # (..., H, S)
-    return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=horizon)
+    return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=horizon, horizon=horizon)
+
+
+class _FiniteHorizonSoftVI(torch.autograd.Function):
+    """Time-indexed ``V (..., H, S)`` of :func:`_finite_horizon` with a closed-form backward.
+
+    ``dV_t = pi_t . (dr + gamma T dV_{t+1})`` on non-terminal states, so the adjoint of ``V_t`` flows
+    forward in time like mass, ``u_0 = g_0``, ``u_t = g_t + gamma sum_{s, a} u_{t-1}(s) pi_{t-1}(a|s)
+    T(.|s, a)`` (terminal states masked), and ``dL/dr(s, a) = sum_t u_t(s) pi_t(a|s)``: for
+    ``g = e_{s_0}`` at ``t = 0`` that is the discounted state-action occupancy of the ``H`` steps
+    from ``s_0``. One pass over time, memory of the policies only (no graph of the backups).
+    """
+
+    @staticmethod
+    def forward(ctx, r_sa, mdp, horizon):
+        with torch.no_grad():
+            sol = _finite_horizon(mdp, r_sa, horizon)
+        ctx.mdp = mdp
+        ctx.save_for_backward(sol.policy)
+        return sol.V
+
+    @staticmethod
+    def backward(ctx, grad_V):
+        (policy,) = ctx.saved_tensors  # (..., H, S, A)
+        mdp = ctx.mdp
+        live = mdp.nonterminal
+        u = grad_V[..., 0, :] * live
+        grad_r = policy[..., 0, :, :] * u.unsqueeze(-1)
+        for t in range(1, policy.shape[-3]):
+            u = (grad_V[..., t, :] + mdp.gamma * mdp.push_forward(policy[..., t - 1, :, :] * u.unsqueeze(-1))) * live
+            grad_r = grad_r + policy[..., t, :, :] * u.unsqueeze(-1)
+        return grad_r * live[:, None], None, None
+
+
+def _finite_horizon_implicit(mdp: TabularMDP, r_sa: Tensor, horizon: int) -> SoftVIResult:
+    """:func:`_finite_horizon` with ``V`` from :class:`_FiniteHorizonSoftVI`; ``Q`` and the policy are
+    one ordinary (differentiable) backup of it, as on the infinite horizon."""
+    V = _FiniteHorizonSoftVI.apply(r_sa, mdp, horizon)  # (..., H, S)
+    V_next = torch.cat([V[..., 1:, :], torch.zeros_like(V[..., :1, :])], dim=-2)
+    Q = r_sa.unsqueeze(-3) + mdp.gamma * mdp.expect_next(V_next)  # (..., H, S, A)
+    log_policy = torch.log_softmax(Q, dim=-1)
+    return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=horizon, horizon=horizon)
 
 
 class _ImplicitSoftVI(torch.autograd.Function):
@@ -499,9 +543,13 @@ def soft_value_iteration(
         horizon: ``None`` (default) for the infinite-horizon fixed point. An integer ``H`` gives
             the finite-horizon, time-indexed solution instead: ``V_H = 0``,
             ``Q_t(s, a) = r(s, a) + gamma sum_s' T(s'|s,a) V_{t+1}(s')``, ``V_t = logsumexp_a Q_t``
-            for ``t = H-1 .. 0`` (``H - t`` steps to go; imitation's ``mce_partition_fh``).
-            Gradients then flow by autograd through the ``H`` backups (exact); ``tol``,
-            ``max_iter``, ``grad`` and ``adjoint_method`` do not apply.
+            for ``t = H-1 .. 0`` (``H - t`` steps to go; imitation's ``mce_partition_fh``), for
+            any ``gamma`` in ``[0, 1]``. Gradients are exact either way: ``grad="implicit"`` by
+            the closed form (the adjoint flows forward in time as an occupancy,
+            :class:`_FiniteHorizonSoftVI`), ``grad="unroll"`` by autograd through the ``H``
+            backups; ``tol``, ``max_iter``, ``method``, ``adjoint_method`` and ``init`` do not apply.
+            The infinite horizon at ``gamma = 1`` needs a proper MDP
+            (:meth:`~torch_aitl.mdp.TabularMDP.check_proper`, a ``ValueError`` otherwise).
         method: on an MDP with cycles, ``"newton"`` (soft policy iteration with value-iteration
             sweeps between its steps far from the fixed point), ``"pi"`` (plain soft policy
             iteration: a Newton step after every backup) or ``"vi"`` (plain soft value
@@ -538,7 +586,11 @@ def soft_value_iteration(
     if horizon is not None:
         if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon: expected a positive number of steps (or None for infinite), got {horizon!r}")
+        if grad == "implicit" and torch.is_grad_enabled() and r_sa.requires_grad:
+            return _finite_horizon_implicit(mdp, r_sa, int(horizon))
         return _finite_horizon(mdp, r_sa, int(horizon))
+    if mdp.gamma == 1.0:
+        mdp.check_proper("soft value iteration at gamma = 1 on the infinite horizon")
     tol = default_tol(r_sa.dtype) if tol is None else float(tol)
     init = _check_init(init, r_sa)
     if not (torch.is_grad_enabled() and r_sa.requires_grad):  # nothing to differentiate
@@ -572,6 +624,8 @@ def value_iteration(
     Not differentiable (the optimal policy is piecewise constant in the reward).
     """
     r_sa = _state_action_reward(mdp, reward, state_action).detach()
+    if mdp.gamma == 1.0:
+        mdp.check_proper("value iteration at gamma = 1")
     tol = default_tol(r_sa.dtype) if tol is None else float(tol)
     V = torch.zeros(r_sa.shape[:-1], dtype=r_sa.dtype, device=r_sa.device)
     depth = mdp.depth
