@@ -178,7 +178,7 @@ def test_expected_causal_log_likelihood_finite_horizon_against_samples_and_gradi
                                 generator=torch.Generator().manual_seed(0)), horizon=H, time_indexed=True,
                                 generator=torch.Generator().manual_seed(1))
     emp = causal_log_likelihood(sv.log_policy, demos, 1.0, horizon=H).mean()
-    assert abs(float(E - emp)) < 0.03
+    assert abs(float((E - emp).detach())) < 0.03
     # in expectation the gradient is still the H-step feature gap, exactly
     (g,) = torch.autograd.grad(E, lam)
     mu_E = mdp.initial @ feature_expectations(mdp, expert.policy, horizon=H)
@@ -276,3 +276,85 @@ def test_float32_table_checked_at_its_own_precision_and_renormalised_explicitly(
     assert TabularMDP(T32_np, phi, 1.0, p0).dtype == D  # numpy float32 too
     with pytest.raises(ValueError, match=r"transitions\[0, 0\] sums to .*within 1e-08, the tolerance of torch.float64"):
         TabularMDP(T32.double() * 1.000001, phi, 1.0, p0)
+
+
+# ------------------------------------------------------------------------------- batch MCE-IRL
+
+
+@pytest.mark.parametrize("method", ["gradient", "newton", "lbfgs", "damped"])
+@pytest.mark.parametrize("gamma", [0.9, 1.0])
+def test_batch_mce_irl_finite_horizon_recovers_the_feature_expectations(method, gamma):
+    from torch_aitl.learners import batch_mce_irl
+
+    mdp = random_mdp(S=6, A=3, gamma=gamma, seed=2)
+    H = 5
+    lam_star = torch.tensor([1.0, -0.5], dtype=D)
+    pi = soft_value_iteration(mdp, mdp.features @ lam_star, horizon=H).policy
+    mu_star = feature_expectations(mdp, pi, horizon=H)
+    starts = torch.tensor([0, 2, 4])
+    kw = {"lr": 2.0, "iters": 3000, "tol": 1e-11} if method == "gradient" else {}
+    lam = batch_mce_irl(mdp, mu_star[starts], starts, method=method, horizon=H, **kw)
+    mu = feature_expectations(mdp, soft_value_iteration(mdp, mdp.features @ lam, horizon=H).policy, horizon=H)
+    assert (mu[starts].mean(0) - mu_star[starts].mean(0)).abs().max() < 1e-8
+    # and it is not the infinite-horizon answer: that model's counts differ
+    if method == "newton":
+        lam_inf = batch_mce_irl(mdp, mu_star[starts], starts, method="newton") if gamma < 1 else None
+        assert lam_inf is None or (lam_inf - lam).abs().max() > 1e-3
+
+
+def test_batch_mce_irl_newton_finite_horizon_batched_over_runs_equals_one_at_a_time():
+    from torch_aitl.learners import batch_mce_irl
+
+    mdp = random_mdp(S=6, A=3, gamma=1.0, seed=4)
+    H = 4
+    starts = torch.tensor([1, 3])
+    mus = torch.stack([feature_expectations(mdp, soft_value_iteration(mdp, mdp.features @ torch.tensor(l, dtype=D),
+                                                                        horizon=H).policy, horizon=H)[starts]
+                       for l in ([0.5, 0.2], [-1.0, 1.0])])
+    both = batch_mce_irl(mdp, mus, starts, method="newton", horizon=H)
+    one = torch.stack([batch_mce_irl(mdp, m, starts, method="newton", horizon=H) for m in mus])
+    assert torch.allclose(both, one, atol=1e-10)
+
+
+def test_batch_fit_toward_an_unreachable_target_stops_with_a_message_about_the_fit():
+    from torch_aitl.learners import FitDiverged, batch_mce_irl
+
+    mdp = random_mdp(S=5, A=2, gamma=0.9)
+    # feature counts far outside what any policy reaches: the optimum is at infinity
+    with pytest.raises(FitDiverged, match=r"batch_mce_irl: diverged at iteration \d+: the parameters' norm is"):
+        batch_mce_irl(mdp, torch.full((1, 2), 50.0, dtype=D), torch.tensor([0]), lr=1e5, iters=100)
+
+
+def test_fit_reward_warns_when_it_stops_unconverged():
+    from torch_aitl.fit import fit_reward
+
+    mdp = random_mdp(S=6, A=3, gamma=0.9, seed=5)
+    mdp = TabularMDP(mdp.transitions, torch.eye(6, dtype=D), 0.9, mdp.initial)  # one-hot on a stochastic MDP
+    pi = torch.full((6, 3), 1 / 3, dtype=D)
+    demos = sample_trajectories(mdp, pi, torch.arange(6).repeat(3), horizon=30, generator=torch.Generator().manual_seed(0))
+    with pytest.warns(RuntimeWarning, match=r"did not converge: the budget max_iter=3 ran out with the gradient norm at "
+                                            r".*try l2 > 0 \(fit.l2\), more iterations \(fit.max_iter\)"):
+        res = fit_reward(mdp, demos, l2=0.0, max_iter=3)
+    assert not res.converged
+
+
+@pytest.mark.parametrize("state_action", [False, True])
+def test_fit_reward_finite_horizon_matches_the_demonstrations_occupancy(state_action):
+    from torch_aitl.fit import demo_occupancy, fit_reward
+
+    mdp = random_mdp(S=5, A=2, gamma=1.0, seed=6)
+    H = 6
+    expert = soft_value_iteration(mdp, mdp.features @ torch.tensor([1.0, -1.0], dtype=D), horizon=H).policy
+    demos = sample_trajectories(mdp, expert, torch.arange(5).repeat(40), horizon=H, time_indexed=True,
+                                generator=torch.Generator().manual_seed(0))
+    res = fit_reward(mdp, demos, horizon=H, state_action=state_action, l2=0.1 if state_action else 0.0,
+                     tol=1e-6 if state_action else 1e-9)
+    assert res.converged and res.policy.shape == (H, 5, 2)
+    if not state_action:  # MCE optimality: the fitted H-step counts are the demonstrations'
+        assert torch.allclose(res.mu_fit, res.mu_demo, atol=1e-8)
+        assert torch.allclose(res.mu_demo, demo_occupancy(mdp, demos) @ mdp.features, atol=1e-12)
+    # the infinite-horizon objective refuses gamma = 1 on this (improper) MDP
+    with pytest.raises(ValueError, match="fit_reward at gamma = 1 without a horizon: the MDP is not proper"):
+        fit_reward(mdp, demos)
+    with pytest.raises(ValueError, match="more than horizon=3"):
+        fit_reward(mdp, demos, horizon=3)

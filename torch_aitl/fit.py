@@ -61,7 +61,7 @@ from .config import (
 )
 from .demonstrations import Demonstrations
 from .envs.tabular_config import NpzEnvConfig, required
-from .evaluation import occupancy_from
+from .evaluation import finite_horizon_occupancy, occupancy_from
 from .learners import LBFGS_OPTIONS
 from .likelihood import causal_log_likelihood
 from .mdp import TabularMDP, Tensor
@@ -127,7 +127,7 @@ class FitResult:
         params: ``(P,)`` the fitted parameters (``P = d`` for a linear reward).
         weights: ``(d,)`` the linear reward's weights, ``None`` for a network.
         reward: ``(S,)``, or ``(S, A)`` when ``state_action``: the fitted reward (0 at terminal states).
-        policy: ``(S, A)`` its soft-optimal policy.
+        policy: ``(S, A)`` its soft-optimal policy (``(H, S, A)``, time-indexed, with ``horizon=H``).
         state_action: whether ``reward`` is a state-action reward.
         mu_demo: ``(d,)`` the demonstrations' mean discounted feature counts (in the reward's
             features: ``psi`` for a state-action linear reward, ``phi`` otherwise).
@@ -136,8 +136,9 @@ class FitResult:
         history: one row per iteration (``iteration`` 0 is the initial point): ``objective``
             ``J``, ``log_likelihood`` (the demonstrations' mean causal log-likelihood under the
             current policy), ``mu_gap`` ``||mu^D - mu^pi||`` and ``grad_norm`` ``||dJ/dtheta||``.
-        converged: whether ``grad_norm <= tol`` was reached (False, with a warning, when the
-            parameters' norm passed :data:`DIVERGED`: the unregularised optimum is at infinity).
+        converged: whether ``grad_norm <= tol`` was reached (False always comes with a
+            ``RuntimeWarning``: the parameters' norm passed :data:`DIVERGED`, the unregularised
+            optimum being at infinity, or the budget ran out, or the line search stalled).
         iterations: optimiser iterations run.
         options: the settings of the fit (reward, optimizer, l2, tol, max_iter, lr, seed).
         seconds: wall-clock time of the fit.
@@ -313,6 +314,7 @@ def fit_reward(
     lr: float = FitOptions.lr,
     seed: int = NeuralRewardConfig.init_seed,
     callback: Callable[[dict[str, float]], Any] | None = None,
+    horizon: int | None = None,
 ) -> FitResult:
     """Batch MCE-IRL: the reward that maximises the demonstrations' objective ``J`` (module docstring).
 
@@ -335,6 +337,15 @@ def fit_reward(
         lr: Adam's step size (L-BFGS takes unit steps scaled by its line search).
         seed: initialisation of a reward network (a linear reward starts at 0).
         callback: called with each :attr:`FitResult.history` row; returning ``True`` stops the fit.
+        horizon: ``None`` (default) for the infinite-horizon model, or ``H`` for the finite-horizon
+            one: time-indexed soft VI over ``H`` steps, ``V_0`` in ``J`` and the ``H``-step
+            occupancies (demonstrations of at most ``H`` steps; any ``gamma`` in ``[0, 1]``, so
+            imitation's undiscounted set-up is ``mdp.gamma = 1``). The policy is then ``(H, S, A)``.
+
+    Warns:
+        RuntimeWarning: whenever the fit stops unconverged (``converged`` False): the parameters
+            diverge, the budget ``max_iter`` ran out, the line search stalled or the callback
+            stopped it; the message names the last gradient norm and what to try.
 
     Returns:
         :class:`FitResult`.
@@ -357,6 +368,17 @@ def fit_reward(
     if optimizer == "adam" and not lr > 0:
         raise ValueError(f"lr: expected a positive step size, got {lr!r}")
     check_demonstrations(mdp, demos)
+    if horizon is not None:
+        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon: expected a positive number of steps (or None for infinite), got {horizon!r}")
+        horizon = int(horizon)
+        if int(demos.lengths.max()) > horizon:
+            raise ValueError(f"demos: a trajectory has {int(demos.lengths.max())} steps, more than horizon={horizon}; "
+                             "expected demonstrations of at most the horizon")
+        demos = demos if demos.horizon <= horizon else Demonstrations(
+            demos.states[:, :horizon + 1], demos.actions[:, :horizon], demos.lengths)
+    elif mdp.gamma == 1.0:
+        mdp.check_proper("fit_reward at gamma = 1 without a horizon")
     start = time.perf_counter()
     param = _Parametrisation(mdp, reward, bool(state_action), features, int(seed))
     rho_demo = demo_occupancy(mdp, demos, state_action=param.state_action)
@@ -367,8 +389,9 @@ def fit_reward(
         """Minus ``J`` at ``theta``, with ``theta.grad`` set, and the history row's numbers."""
         r = param(theta, mdp)
         r.retain_grad()
-        sol = soft_value_iteration(mdp, r, state_action=param.state_action)
-        objective = (r * rho_demo).sum() - sol.V @ p0 - 0.5 * l2 * (theta * theta).sum()
+        sol = soft_value_iteration(mdp, r, state_action=param.state_action, horizon=horizon)
+        V0 = sol.V if horizon is None else sol.V[0]
+        objective = (r * rho_demo).sum() - V0 @ p0 - 0.5 * l2 * (theta * theta).sum()
         loss = -objective
         if theta.grad is not None:
             theta.grad = None
@@ -376,7 +399,7 @@ def fit_reward(
         # d(-J)/dr = rho^pi - rho^D: the occupancy gap, seen through the features, is -(mu^D - mu^pi).
         gap = param.contract(r.grad)
         with torch.no_grad():
-            ll = causal_log_likelihood(sol.log_policy, demos, mdp.gamma).mean()
+            ll = causal_log_likelihood(sol.log_policy, demos, mdp.gamma, horizon=horizon).mean()
         row = {"objective": float(objective.detach()), "log_likelihood": float(ll), "mu_gap": float(gap.norm()),
                "grad_norm": float(theta.grad.norm())}
         return loss.detach(), row
@@ -402,6 +425,7 @@ def fit_reward(
         opt = torch.optim.Adam([theta], lr=lr)
     iterations = 0
     restarted = False
+    why = f"the budget max_iter={int(max_iter)} ran out"
     for it in range(int(max_iter) + 1):
         if "theta" not in cache or not torch.equal(cache["theta"], theta.detach()):
             closure()
@@ -412,6 +436,7 @@ def fit_reward(
             converged = True
             break
         if stop is True or it == max_iter:
+            why = why if it == max_iter else "the callback stopped it"
             break
         before = theta.detach().clone()
         if optimizer == "lbfgs":
@@ -425,28 +450,40 @@ def fit_reward(
                 f"fit_reward: the parameters grow without bound (norm {size:.3g} after {iterations} iterations): no "
                 "reward of this form matches the demonstrations' counts exactly (sampled occupancies rarely are any "
                 "policy's, e.g. with one-hot features on a stochastic MDP); pass l2 > 0", RuntimeWarning, stacklevel=2)
+            why = None  # warned already
             break
         if torch.equal(before, theta.detach()):
             # The line search found no better point: near the optimum the objective's changes drown
             # in round-off. Restart L-BFGS's memory once from here, then give up.
             if restarted or optimizer != "lbfgs":
+                why = "the line search found no better point (round-off near the optimum, or a flat objective)"
                 break
             restarted = True
             opt.state.clear()
         else:
             restarted = False
 
+    if not converged and why is not None:
+        warnings.warn(
+            f"fit_reward: did not converge: {why} with the gradient norm at {history[-1]['grad_norm']:.3g} > tol={tol:g} "
+            f"after {iterations} iterations; try l2 > 0 (fit.l2), more iterations (fit.max_iter) or a looser tol "
+            "(fit.tol)", RuntimeWarning, stacklevel=2)
     with torch.no_grad():
         theta_hat = theta.detach()
         r_hat = param(theta_hat, mdp).detach()
-        sol = soft_value_iteration(mdp, r_hat, state_action=param.state_action)
+        sol = soft_value_iteration(mdp, r_hat, state_action=param.state_action, horizon=horizon)
         policy = sol.policy
-        rho_s = occupancy_from(mdp, policy, p0)
-        rho_fit = rho_s.unsqueeze(-1) * policy if param.state_action else rho_s
+        if horizon is None:
+            rho_s = occupancy_from(mdp, policy, p0)
+            rho_fit = rho_s.unsqueeze(-1) * policy if param.state_action else rho_s
+        else:  # sum_t gamma^t D_t(s) [pi_t(a|s)]
+            D = finite_horizon_occupancy(mdp, policy, p0)[:-1] * mdp.nonterminal  # (H, S)
+            D = D * (mdp.gamma ** torch.arange(horizon, dtype=D.dtype, device=D.device)).unsqueeze(-1)
+            rho_fit = (D.unsqueeze(-1) * policy).sum(0) if param.state_action else D.sum(0)
         mu_fit = param.contract(rho_fit)
     options = {"reward": reward if isinstance(reward, str) else type(reward).__name__ if isinstance(reward, nn.Module)
                else dict(reward.items()), "state_action": param.state_action, "optimizer": optimizer, "l2": float(l2),
-               "tol": float(tol), "max_iter": int(max_iter), "lr": float(lr), "seed": int(seed)}
+               "tol": float(tol), "max_iter": int(max_iter), "lr": float(lr), "seed": int(seed), "horizon": horizon}
     return FitResult(
         params=theta_hat, weights=theta_hat if param.linear else None, reward=r_hat, policy=policy,
         state_action=param.state_action, mu_demo=mu_demo, mu_fit=mu_fit, history=history, converged=converged,

@@ -27,7 +27,7 @@ import torch
 
 from .config import FIT_OPTIMIZERS, INIT_METHODS, OPTIMIZERS, SCHEDULES
 from .demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
-from .evaluation import occupancy_from, policy_reward, solve_forward
+from .evaluation import feature_expectations, occupancy_from, policy_reward, solve_forward
 from .layers import soft_evaluate
 from .layers import supports as supports_fused
 from .mdp import TabularMDP, Tensor
@@ -39,8 +39,35 @@ __all__ = [
     "batch_mce_irl_newton", "batch_mce_irl_damped",
     "mce_log_likelihood", "dual_objective", "batch_fit", "lbfgs_fit", "adam_step", "pretrain", "expert_samples",
     "pretrain_linear", "pretrain_neural", "batch_groups", "refresh_together", "LBFGS_OPTIONS", "LinearWarmStart",
-    "extrapolate_values",
+    "extrapolate_values", "BATCH_METHODS", "FitDiverged",
 ]
+
+#: The batch MCE-IRL optimisers, one list for every caller (:func:`batch_mce_irl`'s ``method``).
+BATCH_METHODS = ("gradient", "newton", "lbfgs", "damped")
+#: Parameter norm past which a batch fit is taken to diverge (its optimum lies at infinity).
+DIVERGED_NORM = 1e6
+
+
+class FitDiverged(ValueError):
+    """A batch MCE-IRL fit whose parameters grew without bound or became non-finite."""
+
+
+def _check_params(lam: Tensor, it: int, fit: str) -> None:
+    """Raise :class:`FitDiverged` naming the fit, the iteration and the norm once ``lam (..., d)``
+    leaves ``DIVERGED_NORM`` or is not finite (before soft VI would fail on the reward)."""
+    norm = lam.norm(dim=-1).amax() if lam.numel() else lam.new_zeros(())
+    if not bool(torch.isfinite(norm)) or float(norm) > DIVERGED_NORM:
+        raise FitDiverged(
+            f"{fit}: diverged at iteration {it}: the parameters' norm is {float(norm):.3g} (limit {DIVERGED_NORM:g}); no "
+            "reward of this form matches the demonstrations' feature counts (e.g. sampled counts that no policy has); "
+            "use a smaller step, a finite radius, or regularise")
+
+
+def _horizon_mu(mdp: TabularMDP, lam: Tensor, horizon: int) -> tuple[Tensor, Tensor]:
+    """``(V_0 (R, S), mu (R, S, d))`` of the ``horizon``-step soft-optimal policy of ``lam (R, d)``."""
+    with torch.no_grad():
+        sv = soft_value_iteration(mdp, lam @ mdp.features_masked.T, horizon=horizon)
+        return sv.V[..., 0, :], feature_expectations(mdp, sv.policy, horizon=horizon)
 
 
 def project_ball(lam: Tensor, radius: float) -> Tensor:
@@ -184,10 +211,22 @@ def batch_mce_irl(
     iters: int = 500,
     radius: float = float("inf"),
     tol: float = 0.0,
+    method: str = "gradient",
+    horizon: int | None = None,
 ) -> Tensor:
-    """Batch MCE-IRL by projected gradient ascent on the causal log-likelihood.
+    """Batch MCE-IRL: the linear reward whose soft-optimal policy has the demonstrations' feature counts.
 
-    The gradient of the (weighted) log-likelihood is ``sum_k w_k (mu_demo_k - mu^{pi_lambda, s_k})``.
+    Maximises the (weighted) causal log-likelihood ``sum_k w_k (<lambda, mu_demo_k> - V_soft(s_k))``,
+    whose gradient is ``sum_k w_k (mu_demo_k - mu^{pi_lambda, s_k})``. ``method`` (one of
+    :data:`BATCH_METHODS`) picks the optimiser: ``"gradient"`` (default: ``iters`` projected
+    gradient steps of size ``lr``, stopping early once every run's gradient norm is below ``tol``),
+    ``"newton"`` (:func:`batch_mce_irl_newton`), ``"lbfgs"`` (:func:`batch_mce_irl_lbfgs`) or
+    ``"damped"`` (:func:`batch_mce_irl_damped`), the last three to convergence (``iters`` their
+    iteration budget, ``tol`` their tolerance when positive) and then projected onto Omega.
+
+    ``horizon=H`` fits the finite-horizon model instead: the ``H``-step soft value ``V_0`` and the
+    ``H``-step feature expectations of the time-indexed soft-optimal policy (demonstrations of at
+    most ``H`` steps; any ``gamma`` in ``[0, 1]``), with every optimiser.
 
     Args:
         mu_demo: ``(K, d)`` or ``(R, K, d)`` demonstrations' (mean) feature counts per start.
@@ -196,10 +235,29 @@ def batch_mce_irl(
         lam0: ``(d,)`` or ``(R, d)`` initial parameters (default 0).
         lr: step size; iters: number of steps; radius: Omega's radius.
         tol: stop early once every run's gradient norm is below ``tol``.
+        method: the optimiser, one of :data:`BATCH_METHODS`.
+        horizon: ``None`` (infinite horizon) or the number of steps ``H``.
 
     Returns:
         ``(d,)`` or ``(R, d)`` fitted parameters.
+
+    Raises:
+        FitDiverged: (a ``ValueError``) when the parameters' norm passes ``1e6`` or stops being
+            finite, naming the iteration (the gradient method; the others stop at their optimum).
     """
+    if method not in BATCH_METHODS:
+        raise ValueError(f"method: unknown {method!r}; expected one of {BATCH_METHODS}")
+    if method != "gradient":
+        kw = {"weights": weights, "lam0": lam0, "max_iter": iters, "horizon": horizon}
+        if tol > 0:
+            kw["tol"] = tol
+        fit = {"newton": batch_mce_irl_newton, "lbfgs": batch_mce_irl_lbfgs, "damped": batch_mce_irl_damped}[method]
+        if method in ("lbfgs", "damped") and (mu_demo.dim() == 3 or (lam0 is not None and lam0.dim() == 2)):
+            R = max(mu_demo.shape[0] if mu_demo.dim() == 3 else 1, lam0.shape[0] if lam0 is not None and lam0.dim() == 2 else 1)
+            mus = mu_demo.expand(R, *mu_demo.shape[-2:]) if mu_demo.dim() == 3 else mu_demo.expand(R, *mu_demo.shape)
+            lams = [None] * R if lam0 is None else list(lam0.expand(R, mu_demo.shape[-1]))
+            return project_ball(torch.stack([fit(mdp, m, starts, **{**kw, "lam0": l}) for m, l in zip(mus, lams)]), radius)
+        return project_ball(fit(mdp, mu_demo, starts, **kw), radius)
     starts = torch.as_tensor(starts, device=mdp.device).long()
     K, d = starts.shape[0], mdp.num_features
     if mu_demo.shape[-2:] != (K, d):
@@ -207,13 +265,15 @@ def batch_mce_irl(
     w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
     lam = torch.zeros(mu_demo.shape[:-2] + (d,), dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.clone()
     target = (w[:, None] * mu_demo).sum(-2)
-    solve = LinearWarmStart(mdp)  # each step's soft VI starts from the previous one's
-    for _ in range(iters):
-        stats = solve(lam)
-        grad = target - (w[:, None] * stats.mu[..., starts, :]).sum(-2)
+    solve = LinearWarmStart(mdp) if horizon is None else None  # each step's soft VI starts from the previous one's
+    for it in range(iters):
+        _check_params(lam, it, "batch_mce_irl")
+        mu = solve(lam).mu if solve is not None else _horizon_mu(mdp, lam, horizon)[1]
+        grad = target - (w[:, None] * mu[..., starts, :]).sum(-2)
         lam = project_ball(lam + lr * grad, radius)
         if tol > 0 and bool((grad.norm(dim=-1) < tol).all()):
             break
+    _check_params(lam, iters, "batch_mce_irl")
     return lam
 
 
@@ -556,7 +616,7 @@ def refresh_together(learners, groups: list[list[int]] | None = None) -> list[Po
 
 
 def mce_log_likelihood(mdp: TabularMDP, lam: Tensor, mu_demo: Tensor, starts: Tensor, weights: Tensor, *,
-                       warm: dict | None = None) -> Tensor:
+                       warm: dict | None = None, horizon: int | None = None) -> Tensor:
     """Expected causal log-likelihood ``sum_k w_k (<lambda, mu_demo_k> - V_soft_lambda(s_k))`` (eq. 1).
 
     Exact for demonstrations' mean feature counts ``mu_demo (K, d)`` from starts ``(K,)``: along a
@@ -566,7 +626,11 @@ def mce_log_likelihood(mdp: TabularMDP, lam: Tensor, mu_demo: Tensor, starts: Te
 
     ``warm``: a dict that an optimiser's evaluations share: soft VI starts from the values of the
     previous evaluation (``warm["V"]``, updated here), the same fixed point to tolerance.
+    ``horizon=H``: the ``H``-step model (``V_0`` of the time-indexed soft VI; ``warm`` unused).
     """
+    if horizon is not None:
+        V0 = soft_value_iteration(mdp, lam @ mdp.features_masked.T, horizon=horizon).V[..., 0, :]
+        return (weights * ((mu_demo * lam).sum(-1) - V0[starts])).sum()
     init = None if warm is None else warm.get("V")
     V = soft_value_iteration(mdp, lam @ mdp.features_masked.T, init=init).V
     if warm is not None and mdp.depth is None:
@@ -606,6 +670,7 @@ def batch_mce_irl_lbfgs(
     lam0: Tensor | None = None,
     max_iter: int = 500,
     tol: float = 1e-9,
+    horizon: int | None = None,
 ) -> Tensor:
     """Batch MCE-IRL to convergence with L-BFGS (strong-Wolfe line search) on the log-likelihood.
 
@@ -615,6 +680,7 @@ def batch_mce_irl_lbfgs(
 
     Args:
         mu_demo: ``(K, d)``; starts ``(K,)``; weights ``(K,)`` (default uniform); lam0 ``(d,)`` (default 0).
+        horizon: ``None`` or ``H``, as for :func:`batch_mce_irl`.
 
     Returns:
         ``(d,)`` the maximiser reachable from ``lam0``.
@@ -626,14 +692,22 @@ def batch_mce_irl_lbfgs(
     w = torch.full((K,), 1.0 / K, dtype=mdp.dtype, device=mdp.device) if weights is None else weights
     lam0 = torch.zeros(d, dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0
     warm: dict = {}  # the line search's evaluations are nearby: each soft VI starts from the last one's values
-    return lbfgs_fit(lam0, lambda lam: -mce_log_likelihood(mdp, lam, mu_demo, starts, w, warm=warm), max_iter=max_iter,
-                     tol=tol)
+    _check_params(lam0, 0, "batch_mce_irl_lbfgs")
+    lam = lbfgs_fit(lam0, lambda lam: -mce_log_likelihood(mdp, lam, mu_demo, starts, w, warm=warm, horizon=horizon),
+                    max_iter=max_iter, tol=tol)
+    _check_params(lam, max_iter, "batch_mce_irl_lbfgs")
+    return lam
 
 
-def _mce_objective(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor, warm: dict | None = None
-                   ) -> tuple[Tensor, Tensor]:
+def _mce_objective(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor, warm: dict | None = None,
+                   horizon: int | None = None) -> tuple[Tensor, Tensor]:
     """``f (R,)``: the weighted causal log-likelihood ``<lambda, target> - <start_w, V_soft_lambda>`` of
-    ``lam (R, d)``, and the soft-optimal policy ``(R, S, A)``. ``warm``: as :func:`mce_log_likelihood`'s."""
+    ``lam (R, d)``, and the soft-optimal policy ``(R, S, A)`` (``(R, H, S, A)`` with ``horizon=H``,
+    ``V_0`` then in ``f``). ``warm``: as :func:`mce_log_likelihood`'s."""
+    if horizon is not None:
+        with torch.no_grad():
+            sv = soft_value_iteration(mdp, lam @ mdp.features_masked.T, horizon=horizon)
+        return (lam * target).sum(-1) - (sv.V[..., 0, :] * start_w).sum(-1), sv.policy
     init = None if warm is None else warm.get("V")
     with torch.no_grad():
         sv = soft_value_iteration(mdp, lam @ mdp.features_masked.T, init=init)
@@ -642,16 +716,32 @@ def _mce_objective(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor
     return (lam * target).sum(-1) - (sv.V * start_w).sum(-1), sv.policy
 
 
-def _mce_newton_parts(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor, warm: dict | None = None
-                      ) -> tuple[Tensor, Tensor, Tensor]:
+def _mce_newton_parts_fh(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor, horizon: int
+                         ) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_mce_newton_parts` of the ``horizon``-step model: ``H = d mu / d lambda`` by autograd
+    through the time-indexed backups (``d`` backward passes of the gradient; exact)."""
+    x = lam.detach().clone().requires_grad_()
+    with torch.enable_grad():
+        sv = soft_value_iteration(mdp, x @ mdp.features_masked.T, horizon=horizon, grad="unroll")
+        f = (x * target).sum(-1) - (sv.V[..., 0, :] * start_w).sum(-1)
+        (g,) = torch.autograd.grad(f.sum(), x, create_graph=True)  # (R, d): target - mu
+        rows = [torch.autograd.grad(g[:, i].sum(), x, retain_graph=True)[0] for i in range(g.shape[-1])]
+    H = -torch.stack(rows, dim=-2)  # (R, d, d): rows d g_i / d lambda, runs independent
+    return f.detach(), g.detach(), 0.5 * (H + H.transpose(-1, -2))
+
+
+def _mce_newton_parts(mdp: TabularMDP, lam: Tensor, target: Tensor, start_w: Tensor, warm: dict | None = None,
+                      horizon: int | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """``f (R,)``, gradient ``g (R, d)`` and Hessian ``-H (R, d, d)`` of the log-likelihood at ``lam (R, d)``.
 
     ``g = target - mu^{pi, start_w}``. ``H = d mu^{pi, start_w} / d lambda`` in closed form: with
     ``M(s, a) = E[mu(s') | s, a]``, ``d pi(a|s) / d lambda = gamma pi(a|s) (M(s, a) - E_pi M(s, .))``,
     so ``d mu(s)`` gathers ``C(s) = gamma^2 Cov_{a ~ pi(s)}[M(s, a)]`` along the discounted
     occupancy ``rho`` from ``start_w``: ``H = sum_s rho(s) C(s)`` (symmetric PSD; one forward and
-    one transposed solve, no autograd).
+    one transposed solve, no autograd). ``horizon=H``: :func:`_mce_newton_parts_fh`.
     """
+    if horizon is not None:
+        return _mce_newton_parts_fh(mdp, lam, target, start_w, horizon)
     f, policy = _mce_objective(mdp, lam, target, start_w, warm)
     mu = solve_forward(mdp, policy, mdp.features_masked)  # (R, S, d)
     rho = occupancy_from(mdp, policy, start_w)  # (R, S)
@@ -695,6 +785,7 @@ def batch_mce_irl_newton(
     lam0: Tensor | None = None,
     max_iter: int = 100,
     tol: float = 1e-10,
+    horizon: int | None = None,
 ) -> Tensor:
     """Batch MCE-IRL to convergence by Newton's method with a backtracking line search, batched over runs.
 
@@ -718,6 +809,7 @@ def batch_mce_irl_newton(
         tol: stop once every run's gradient within the identifiable subspace (``g`` projected onto
             the range of ``H``; all of ``g`` for feature expectations of policies) has
             ``max |g| <= tol``, or its step is at rounding level.
+        horizon: ``None`` or ``H``, as for :func:`batch_mce_irl`.
 
     Returns:
         ``(d,)`` or ``(R, d)`` fitted parameters (the batch shape of ``mu_demo`` / ``lam0``).
@@ -728,7 +820,7 @@ def batch_mce_irl_newton(
     rel = 1e-9 if mdp.dtype == torch.float64 else 1e-4
     active = torch.ones(R, dtype=torch.bool, device=mdp.device)
     for _ in range(max_iter):
-        f, g, H = _mce_newton_parts(mdp, lam, target, start_w)
+        f, g, H = _mce_newton_parts(mdp, lam, target, start_w, horizon=horizon)
         evals, evecs = torch.linalg.eigh(H)
         keep = evals > rel * evals.amax(-1, keepdim=True).clamp_min(1e-300)
         coef = evecs.transpose(-1, -2) @ g.unsqueeze(-1)  # (R, d, 1): g in H's eigenbasis
@@ -746,7 +838,7 @@ def batch_mce_irl_newton(
         for _ in range(60):
             if bool(ok.all()):
                 break
-            f_new, _ = _mce_objective(mdp, lam + alpha[:, None] * p, target, start_w)
+            f_new, _ = _mce_objective(mdp, lam + alpha[:, None] * p, target, start_w, horizon=horizon)
             ok = ok | (f_new >= f + 1e-4 * alpha * dec)
             alpha = torch.where(ok, alpha, 0.5 * alpha)
         moved = active & ok  # a run whose line search found no ascent is done: it cannot improve
@@ -765,6 +857,7 @@ def batch_mce_irl_damped(
     lam0: Tensor | None = None,
     max_iter: int = 200,
     tol: float = 1e-9,
+    horizon: int | None = None,
 ) -> Tensor:
     """One batch MCE-IRL fit to convergence by Newton's method with Levenberg-Marquardt damping.
 
@@ -785,6 +878,7 @@ def batch_mce_irl_damped(
             weights ``(K,)`` (default uniform); lam0 ``(d,)`` (default 0).
         max_iter: accepted-or-retried steps at most.
         tol: stop once ``max |g| <= tol`` (the gradient ``mu_demo - mu^{pi_lambda}``, weighted).
+        horizon: ``None`` or ``H``, as for :func:`batch_mce_irl`.
 
     Returns:
         ``(d,)`` the fitted parameters.
@@ -797,7 +891,7 @@ def batch_mce_irl_damped(
     eps = torch.finfo(mdp.dtype).eps
     warm: dict = {}
     nu = 1e-3
-    f, g, H = _mce_newton_parts(mdp, lam, target, start_w, warm)
+    f, g, H = _mce_newton_parts(mdp, lam, target, start_w, warm, horizon=horizon)
     for _ in range(max_iter):
         if float(g.abs().max()) <= tol:
             break
@@ -810,12 +904,12 @@ def batch_mce_irl_damped(
         p = evecs @ torch.where(move, coef / (evals.clamp_min(0) + nu * top), 0.0)
         pred = float(g[0] @ p - 0.5 * p @ H[0] @ p)
         kept = warm.get("V")
-        f_new, _ = _mce_objective(mdp, lam + p, target, start_w, warm)
+        f_new, _ = _mce_objective(mdp, lam + p, target, start_w, warm, horizon=horizon)
         gain = float(f_new - f)
         if gain >= 0.25 * pred or (gain >= 0 and pred <= 1e3 * eps * max(1.0, abs(float(f)))):
             lam = lam + p
             nu = max(nu / 3, 1e-12)
-            f, g, H = _mce_newton_parts(mdp, lam, target, start_w, warm)
+            f, g, H = _mce_newton_parts(mdp, lam, target, start_w, warm, horizon=horizon)
         else:
             nu *= 4
             if kept is not None:  # start the next trial from the kept point's values, not the rejected one's
