@@ -1,8 +1,9 @@
 """The one source of defaults and types of every config: structured configs, checked once.
 
 Every config group is a dataclass (its fields are the keys, its field defaults THE defaults,
-each field's ``check`` says what is allowed). :func:`register` puts each dataclass's defaults
-into Hydra's ConfigStore, so ``conf/config.yaml`` only selects options (``env: car``,
+each field's ``check`` says what is allowed; the checks are :mod:`torch_aitl.checks`). The
+command lines put each dataclass's defaults into Hydra's ConfigStore
+(:func:`torch_aitl.app.config.register`), so ``conf/config.yaml`` only selects options (``env: car``,
 ``teacher: assistive``) and the YAML files cannot disagree with Python: there are no group YAML
 files. :func:`load_config` turns any config (Hydra's composed ``DictConfig``, a checkpoint's
 saved YAML, or a plain dict in a test or script) into a typed :class:`Config` by the same
@@ -20,7 +21,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
+
+from .checks import (
+    ConfigError, anything, boolean, fail, integer, integer_list, mapping_of, number, number_list, one_of, opt, optional,
+    plain, string, task_map,
+)
+from .mdp import DTYPES
 
 __all__ = [
     "Config", "ConfigError", "EnvConfig", "CarEnvConfig", "NonlinearCarEnvConfig", "LearnerConfig", "InitConfig",
@@ -30,7 +37,7 @@ __all__ = [
     "ENVS", "TEACHERS", "REWARDS", "SCHEDULES", "FEEDBACKS", "CURRICULUM_VARIANTS", "CURRICULUM_AGGREGATES",
     "EXPERTS", "OPTIMIZERS", "FIT_OPTIMIZERS", "INIT_METHODS",
     "DTYPES", "TEACHER_PRESETS", "ScotConfig", "load_config", "load_scot_config", "validate", "register_env",
-    "group_defaults",
+    "group_defaults", "build_section", "load_group", "check_device",
 ]
 
 SCHEDULES = ("constant", "inv_sqrt", "inv_t")
@@ -41,101 +48,6 @@ EXPERTS = ("soft", "optimal")
 INIT_METHODS = ("newton", "lbfgs", "gradient")
 OPTIMIZERS = ("sgd", "adam")
 FIT_OPTIMIZERS = ("lbfgs", "adam", "sgd")
-DTYPES = ("float64", "float32")
-
-
-class ConfigError(ValueError):
-    """A config value is out of range or of the wrong type."""
-
-
-def _fail(key: str, value: Any, expected: str) -> None:
-    raise ConfigError(f"{key}={value!r} is invalid; expected {expected}")
-
-
-# ------------------------------------------------------------------------------ field checks
-# A check takes (key, raw value) and returns the value to use, or raises ConfigError.
-
-
-def integer(lo: int | None = None, hi: int | None = None, what: str = "") -> Callable[[str, Any], int]:
-    expected = ("an integer" + (f" >= {lo}" if lo is not None else "") + (f" <= {hi}" if hi is not None else "")
-                + (f" ({what})" if what else ""))
-
-    def check(key, v):
-        if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo) or (hi is not None and v > hi):
-            _fail(key, v, expected)
-        return int(v)
-
-    return check
-
-
-def number(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False, hi_open: bool = False,
-           what: str = "a finite number") -> Callable[[str, Any], float]:
-    def check(key, v):
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        ok = ok and (lo is None or (v > lo if lo_open else v >= lo)) and (hi is None or (v < hi if hi_open else v <= hi))
-        if not ok:
-            _fail(key, v, what)
-        return float(v)
-
-    return check
-
-
-def boolean(key, v):
-    if not isinstance(v, bool):
-        _fail(key, v, "true or false")
-    return v
-
-
-def one_of(options) -> Callable[[str, Any], Any]:
-    def check(key, v):
-        if v not in options:
-            _fail(key, v, f"one of {list(options)}")
-        return v
-
-    return check
-
-
-def optional(inner: Callable[[str, Any], Any]) -> Callable[[str, Any], Any]:
-    return lambda key, v: None if v is None else inner(key, v)
-
-
-def anything(key, v):
-    return v
-
-
-def string(key, v):
-    if not isinstance(v, str) or not v:
-        _fail(key, v, "a non-empty string")
-    return v
-
-
-def integer_list(key, v):
-    if not isinstance(v, (list, tuple)) or any(isinstance(k, bool) or not isinstance(k, int) for k in v):
-        _fail(key, v, "a list of integers")
-    return [int(k) for k in v]
-
-
-def number_list(key, v):
-    if not isinstance(v, (list, tuple)):
-        _fail(key, v, "a list of numbers")
-    for j, x in enumerate(v):
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-            _fail(f"{key}[{j}]", x, "a finite number")
-    return [float(x) for x in v]
-
-
-def task_map(key, v):
-    if not isinstance(v, Mapping) or any(isinstance(k, bool) or not isinstance(k, int) for k in v.values()):
-        _fail(key, v, "a mapping feature name -> task index, e.g. {grass: 4, HOV: 7}")
-    return {str(f): int(k) for f, k in v.items()}
-
-
-def opt(default: Any, check: Callable[[str, Any], Any], doc: str = "") -> Any:
-    """A config field: its default, its check and what it means (``doc``, shown in docs/architecture.md)."""
-    meta = {"check": check, "doc": doc}
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
-    return field(default=default, metadata=meta)
 
 
 # ------------------------------------------------------------------------------------- schemas
@@ -231,11 +143,11 @@ class CarEnvConfig(EnvConfig):
 
         w = self.weights
         if w is not None and len(w) != len(FEATURE_NAMES):
-            _fail("env.weights", w, f"{len(FEATURE_NAMES)} numbers ({', '.join(FEATURE_NAMES)})")
+            fail("env.weights", w, f"{len(FEATURE_NAMES)} numbers ({', '.join(FEATURE_NAMES)})")
         if self.normalize_weights and not any(self._weights()) and not self._interaction_weights():
-            _fail("env.weights", w, "at least one non-zero weight (normalize_weights divides by their L1 norm)")
+            fail("env.weights", w, "at least one non-zero weight (normalize_weights divides by their L1 norm)")
         if self.lanes is not None and (not isinstance(self.lanes, (list, tuple)) or not self.lanes):
-            _fail("env.lanes", self.lanes, "a non-empty list of lane specs, or null")
+            fail("env.lanes", self.lanes, "a non-empty list of lane specs, or null")
 
     def _interaction_weights(self) -> list[float]:
         return []
@@ -289,7 +201,7 @@ class NonlinearCarEnvConfig(CarEnvConfig):
             feats = inter.get("features") if isinstance(inter, Mapping) else None
             ok = isinstance(feats, (list, tuple)) and len(feats) >= 2 and all(f in FEATURE_NAMES for f in feats)
             if not ok:
-                _fail(f"env.interactions[{j}].features", feats, f">= 2 feature names from {list(FEATURE_NAMES)}")
+                fail(f"env.interactions[{j}].features", feats, f">= 2 feature names from {list(FEATURE_NAMES)}")
             number(what="a finite number")(f"env.interactions[{j}].weight", inter.get("weight"))
         super().check()
 
@@ -364,7 +276,7 @@ class AssistiveConfig(TeacherConfig):
 
     def check(self) -> None:
         if self.demos_per_start == 0 and not self.include_expected:
-            _fail("teacher.demos_per_start", 0, "an integer >= 1 (or 0 with teacher.include_expected=true)")
+            fail("teacher.demos_per_start", 0, "an integer >= 1 (or 0 with teacher.include_expected=true)")
 
 
 @dataclass
@@ -402,7 +314,7 @@ def scot_starts(key, v):
         return v
     if isinstance(v, (list, tuple)) and v:
         return integer_list(key, v)
-    _fail(key, v, "'initial' (the support of P0), 'all' (every non-terminal state) or a non-empty list of states")
+    fail(key, v, "'initial' (the support of P0), 'all' (every non-terminal state) or a non-empty list of states")
 
 
 @dataclass
@@ -426,24 +338,16 @@ class ScotConfig:
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "torch intra-op threads")
 
 
-def _mapping_of(cfg: Any) -> dict:
-    """``cfg`` (a Hydra config or a mapping) as a plain, mutable dict; refused unless a mapping."""
-    raw = _plain(cfg)
-    if not isinstance(raw, Mapping):
-        _fail("config", raw, "a mapping")
-    return dict(raw)
-
-
 def load_scot_config(cfg: Any) -> ScotConfig:
     """The typed, checked :class:`ScotConfig` of ``cfg`` (a Hydra config or a mapping), as :func:`load_config`."""
     if isinstance(cfg, ScotConfig):
         return cfg
-    raw = _mapping_of(cfg)
-    env = _group("env", raw.pop("env", None), "car", {})
-    top = _build(ScotConfig, raw, "")
+    raw = mapping_of(cfg)
+    env = load_group("env", raw.pop("env", None), "car", {})
+    top = build_section(ScotConfig, raw, "")
     top.env = env
     env.check()
-    _check_device(top.device)
+    check_device(top.device)
     return top
 
 
@@ -504,7 +408,7 @@ class NeuralRewardConfig(RewardConfig):
     def check(self) -> None:
         target = self.model.get("_target_") if isinstance(self.model, Mapping) else None
         if not isinstance(target, str) or not target or target == "???":
-            _fail("reward.model._target_", target, "a dotted path to an nn.Module mapping features (S, d) to rewards (S,)")
+            fail("reward.model._target_", target, "a dotted path to an nn.Module mapping features (S, d) to rewards (S,)")
 
 
 @dataclass
@@ -559,14 +463,13 @@ class Config:
 
     @property
     def torch_dtype(self):
-        import torch
-
-        return {"float64": torch.float64, "float32": torch.float32}[self.dtype]
+        return DTYPES[self.dtype]
 
 
 ENVS: dict[str, type[EnvConfig]] = {"car": CarEnvConfig, "car_nonlinear": NonlinearCarEnvConfig}
-TEACHERS: dict[str, type[TeacherConfig]] = {c().name: c for c in (AgnosticConfig, AssistiveConfig, SyntheticConfig,
-                                                                   BlackboxConfig, CurriculumConfig)}
+#: name -> schema of every teacher: filled by :func:`torch_aitl.teachers.register_teacher`, the one
+#: place where a teacher (its classes and this schema) is added.
+TEACHERS: dict[str, type[TeacherConfig]] = {}
 REWARDS: dict[str, type[RewardConfig]] = {"linear": LinearRewardConfig, "mlp": NeuralRewardConfig,
                                           "custom": NeuralRewardConfig}
 LEARNERS: dict[str, type[LearnerConfig]] = {"mce_irl": LearnerConfig}
@@ -599,20 +502,6 @@ def group_defaults(group: str, name: str) -> dict:
     return node
 
 
-def _plain(cfg: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-    except ImportError:  # pragma: no cover
-        return cfg
-    if isinstance(cfg, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(cfg, resolve=True)
-    if isinstance(cfg, Mapping):
-        return {k: _plain(v) for k, v in cfg.items()}
-    if isinstance(cfg, (list, tuple)):
-        return [_plain(v) for v in cfg]
-    return cfg
-
-
 def _merge(base: dict, over: Mapping) -> dict:
     out = dict(base)
     for k, v in over.items():
@@ -620,14 +509,14 @@ def _merge(base: dict, over: Mapping) -> dict:
     return out
 
 
-def _build(cls: type, raw: Any, prefix: str):
+def build_section(cls: type, raw: Any, prefix: str):
     """``cls(**checked raw)``: every field checked, unknown keys refused, missing keys defaulted."""
     if not isinstance(raw, Mapping):
-        _fail(prefix or "config", raw, f"a mapping of {cls.__name__} keys")
+        fail(prefix or "config", raw, f"a mapping of {cls.__name__} keys")
     known = {f.name: f for f in fields(cls)}
     unknown = sorted(set(raw) - set(known) - {"hydra"})
     if unknown:
-        _fail(f"{prefix}.{unknown[0]}" if prefix else unknown[0], raw[unknown[0]],
+        fail(f"{prefix}.{unknown[0]}" if prefix else unknown[0], raw[unknown[0]],
               f"a key of {prefix or 'the config'}: one of {sorted(known)}")
     kw = {}
     for name, f in known.items():
@@ -637,25 +526,28 @@ def _build(cls: type, raw: Any, prefix: str):
         v = raw[name]
         sub = f.default_factory if f.default_factory is not MISSING else None
         if sub is not None and isinstance(sub, type) and is_dataclass(sub):
-            kw[name] = _build(sub, v, key)
+            kw[name] = build_section(sub, v, key)
         else:
             kw[name] = f.metadata.get("check", anything)(key, v)
     return cls(**kw)
 
 
-def _group(group: str, raw: Any, default: str, implied: dict) -> Any:
+def load_group(group: str, raw: Any, default: str, implied: dict) -> Any:
+    """The checked schema of config group ``group`` (``env``, ``learner``, ``teacher``, ``reward``)
+    for ``raw`` (a mapping; its ``name`` picks the option, ``default`` when absent); what selecting
+    that option sets elsewhere (:data:`IMPLIED`) is added to ``implied``."""
     options = GROUPS[group]
     raw = {} if raw is None else raw
     if not isinstance(raw, Mapping):
-        _fail(group, raw, f"a mapping with a name, one of {list(options)}")
+        fail(group, raw, f"a mapping with a name, one of {list(options)}")
     name = raw.get("name", default)
     if name not in options:
-        _fail(f"{group}.name", name, f"one of {list(options)}")
+        fail(f"{group}.name", name, f"one of {list(options)}")
     if (group, name) in IMPLIED:
         implied.update({(group, name): IMPLIED[(group, name)]})
     # Missing keys take the schema's defaults in _build; a given `Any` value (reward.model) replaces
     # the default whole, so another module never inherits the MLP's keyword arguments.
-    return _build(options[name], {**OPTION_DEFAULTS.get((group, name), {}), **raw}, group)
+    return build_section(options[name], {**OPTION_DEFAULTS.get((group, name), {}), **raw}, group)
 
 
 def load_config(cfg: Any) -> Config:
@@ -666,31 +558,31 @@ def load_config(cfg: Any) -> Config:
     """
     if isinstance(cfg, Config):
         return cfg
-    raw = _mapping_of(cfg)
+    raw = mapping_of(cfg)
     implied: dict = {}
-    groups = {g: _group(g, raw.pop(g, None), d, implied) for g, d in
+    groups = {g: load_group(g, raw.pop(g, None), d, implied) for g, d in
               (("env", "car"), ("teacher", "assistive"), ("reward", "linear"))}
     # What a chosen option implies applies unless the config itself sets it (as Hydra's order does).
     lraw = dict(raw.pop("learner", None) or {})
     for over in implied.values():
         lraw = _merge(over.get("learner", {}), lraw)
         raw.update({k: v for k, v in over.items() if k not in GROUPS and k not in raw})  # top-level keys
-    groups["learner"] = _group("learner", lraw, "mce_irl", {})
-    top = _build(Config, raw, "")
+    groups["learner"] = load_group("learner", lraw, "mce_irl", {})
+    top = build_section(Config, raw, "")
     for g, v in groups.items():
         setattr(top, g, v)
     _check(top)
     return top
 
 
-def _check_device(device: str) -> None:
+def check_device(device: str) -> None:
     if device.startswith("cuda"):
         import torch
 
         if not torch.cuda.is_available():
-            _fail("device", device, "'cpu' (no CUDA device is available here)")
+            fail("device", device, "'cpu' (no CUDA device is available here)")
     elif device != "cpu":
-        _fail("device", device, "'cpu' or 'cuda[:N]'")
+        fail("device", device, "'cpu' or 'cuda[:N]'")
 
 
 def _check(c: Config) -> None:
@@ -698,28 +590,28 @@ def _check(c: Config) -> None:
     c.env.check()
     c.teacher.check()
     c.reward.check()
-    _check_device(c.device)
+    check_device(c.device)
     n = c.env.num_tasks()
     if n is not None:
         for key, tasks in (("init_tasks", c.init_tasks), ("metrics.mu_tasks", c.metrics.mu_tasks or []),
                            ("metrics.feature_gaps", list((c.metrics.feature_gaps or {}).values()))):
             bad = [k for k in tasks if not 0 <= k < n]
             if bad:
-                _fail(key, tasks, f"task indices in 0..{n - 1} (unknown task {bad[0]})")
+                fail(key, tasks, f"task indices in 0..{n - 1} (unknown task {bad[0]})")
     names = c.env.feature_names()
     if names is not None:
         for f in c.metrics.feature_gaps or {}:
             if f not in names:
-                _fail("metrics.feature_gaps", f, f"feature names from {list(names)}")
+                fail("metrics.feature_gaps", f, f"feature names from {list(names)}")
     if c.reward.neural:
         if c.expert.kind != "soft":
-            _fail("expert.kind", c.expert.kind,
+            fail("expert.kind", c.expert.kind,
                   f"'soft' with reward={c.reward.name} (a hard expert has no finite MCE-IRL optimum)")
         if c.teacher.name == "synthetic":
-            _fail("teacher.name", c.teacher.name, f"one of {[t for t in TEACHERS if t != 'synthetic']} with "
+            fail("teacher.name", c.teacher.name, f"one of {[t for t in TEACHERS if t != 'synthetic']} with "
                   f"reward={c.reward.name} (the synthetic teacher gives mu^syn, which has no state occupancy)")
         if getattr(c.teacher, "feedback", "omniscient") != "omniscient":
-            _fail("teacher.feedback", c.teacher.feedback, f"'omniscient' with reward={c.reward.name} (the teacher's "
+            fail("teacher.feedback", c.teacher.feedback, f"'omniscient' with reward={c.reward.name} (the teacher's "
                   "estimate of the learner from rollouts is linear MCE-IRL)")
     _check_scales(c)
 
@@ -746,18 +638,18 @@ def _check_scales(c: Config) -> None:
     phi = c.env.max_feature_norm()
     if phi is not None and not c.reward.neural:
         if c.learner.radius * phi * horizon >= limit:
-            _fail("learner.radius", c.learner.radius,
+            fail("learner.radius", c.learner.radius,
                   f"a radius with radius * max||phi|| / (1 - gamma) < {limit:.3g} ({c.dtype} loses the policy beyond)")
     bound = c.env.max_reward(c.expert.scale)
     if bound is not None and c.expert.kind == "soft" and bound * horizon >= limit:
-        _fail("expert.scale", c.expert.scale,
+        fail("expert.scale", c.expert.scale,
               f"a scale with scale * max|R| / (1 - gamma) < {limit:.3g} ({c.dtype} loses the policy beyond)")
     if phi is not None:
         eta = c.reward.eta if c.reward.neural else c.learner.eta
         g = 2 * phi * horizon
         if not eta * g < math.sqrt(big / 10):
             key = "reward.eta" if c.reward.neural else "learner.eta"
-            _fail(key, eta, f"a learning rate with (eta * 2 max||phi|| / (1 - gamma))^2 finite in {c.dtype} "
+            fail(key, eta, f"a learning rate with (eta * 2 max||phi|| / (1 - gamma))^2 finite in {c.dtype} "
                   f"(eta < {math.sqrt(big / 10) / g:.3g})")
 
 
@@ -766,10 +658,8 @@ def validate(cfg: Any) -> Config | None:
 
     A config with ``resume`` set is not checked: the run's own saved config is used, checked when it started.
     """
-    raw = _plain(cfg)
+    raw = plain(cfg)
     if isinstance(raw, Mapping) and raw.get("resume"):
         return None
     return load_config(raw)
 
-
-from .envs import tabular_config  # noqa: E402,F401  (registers env=npz and env=gym; it imports this module)

@@ -47,7 +47,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from .config import NeuralRewardConfig, boolean, integer, number, one_of, opt, optional, string
+from .checks import boolean, integer, number, one_of, opt, optional, string
+from .config import NeuralRewardConfig
 from .demonstrations import Demonstrations
 from .evaluation import finite_horizon_occupancy, occupancy_from
 from .learners import LBFGS_OPTIONS

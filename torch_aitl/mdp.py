@@ -32,6 +32,10 @@ from typing import Any
 import numpy as np
 import torch
 
+#: The dtypes a config may name (``dtype: float64``): the one table of names to torch dtypes.
+DTYPES: dict[str, torch.dtype] = {"float64": torch.float64, "float32": torch.float32}
+
+
 Tensor = torch.Tensor
 
 __all__ = ["TabularMDP", "Tensor", "as_tensor", "broadcast_batch", "probability_atol"]

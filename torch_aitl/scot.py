@@ -46,7 +46,7 @@ from .config import ScotConfig
 from .demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
 from .evaluation import feature_expectations, policy_value
 from .learners import batch_mce_irl
-from .mdp import TabularMDP, Tensor
+from .mdp import DTYPES, TabularMDP, Tensor
 from .planning import soft_value_iteration, value_iteration
 
 __all__ = [
@@ -594,7 +594,7 @@ def run_config(cfg, out_dir: str | None = None) -> dict:
     from .envs import make_world
 
     c = load_scot_config(cfg)
-    dtype = {"float64": torch.float64, "float32": torch.float32}[c.dtype]
+    dtype = DTYPES[c.dtype]
     world = make_world(c.env, dtype=dtype, device=c.device)
     if world.true_weights is None:
         raise ValueError(f"env={c.env.name}: SCOT needs a true reward linear in the features (world.true_weights); "

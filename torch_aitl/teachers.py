@@ -35,7 +35,10 @@ import numpy as np
 import torch
 
 from .demonstrations import Demonstrations, inverse_cdf, sample_feature_counts
-from .config import CURRICULUM_AGGREGATES, CURRICULUM_VARIANTS, AssistiveConfig, CurriculumConfig, SyntheticConfig
+from .config import (
+    CURRICULUM_AGGREGATES, CURRICULUM_VARIANTS, TEACHERS as SCHEMAS, AgnosticConfig, AssistiveConfig, BlackboxConfig,
+    CurriculumConfig, SyntheticConfig, TeacherConfig,
+)
 from .evaluation import occupancy_from, start_occupancies
 from .learners import Learner, LinearWarmStart, learning_rate, project_ball
 from .mdp import TabularMDP, Tensor
@@ -43,11 +46,10 @@ from .targets import Target
 
 __all__ = [
     "Teacher", "AgnosticTeacher", "AssistiveTeacher", "SyntheticTeacher", "BlackboxTeacher", "NeuralAssistiveTeacher",
-    "CurriculumTeacher", "LimitedFeedbackTeacher", "Choice", "RunStreams", "TeachingContext", "TEACHERS",
-    "make_teacher", "score_pool", "score_pool_neural", "synthetic_fit", "trajectory_log_likelihood",
+    "CurriculumTeacher", "LimitedFeedbackTeacher", "Choice", "RunStreams", "TeachingContext", "TEACHERS", "TeacherSpec",
+    "register_teacher", "make_teacher", "score_pool", "score_pool_neural", "synthetic_fit", "trajectory_log_likelihood",
 ]
 
-TEACHERS = ("agnostic", "assistive", "synthetic", "blackbox", "curriculum")
 #: Bytes of uniforms an expert pool draws at a time (:meth:`Teacher._expert_pool`): its memory
 #: beyond the pool itself is about this, whatever the number of runs, candidates and the horizon.
 POOL_CHUNK_BYTES = 128 << 20
@@ -690,14 +692,34 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
         self._solve.load_state_dict(state)
 
 
-# name -> (the teacher of a learner linear in the features, the teacher of one that needs occupancies)
-_CLASSES: dict[str, tuple[type[Teacher], type[Teacher] | None]] = {
-    "agnostic": (AgnosticTeacher, AgnosticTeacher),
-    "assistive": (AssistiveTeacher, NeuralAssistiveTeacher),
-    "synthetic": (SyntheticTeacher, None),
-    "blackbox": (BlackboxTeacher, BlackboxTeacher),
-    "curriculum": (CurriculumTeacher, CurriculumTeacher),
-}
+@dataclass(frozen=True)
+class TeacherSpec:
+    """A registered teacher: its config schema (``teacher=<name>``), the class that teaches a
+    learner linear in the features, and the class that teaches one that needs occupancies
+    (``None``: it cannot)."""
+
+    schema: type[TeacherConfig]
+    linear: type[Teacher]
+    occupancy: type[Teacher] | None
+
+
+#: name -> :class:`TeacherSpec` of every teacher, in the order they were registered.
+TEACHERS: dict[str, TeacherSpec] = {}
+
+
+def register_teacher(schema: type[TeacherConfig], linear: type[Teacher], occupancy: type[Teacher] | None) -> None:
+    """Add a teacher: ``make_teacher`` builds it and its schema becomes the config option
+    ``teacher=<schema().name>`` (:data:`torch_aitl.config.TEACHERS`). The one place to add one."""
+    name = schema().name
+    TEACHERS[name] = TeacherSpec(schema, linear, occupancy)
+    SCHEMAS[name] = schema
+
+
+register_teacher(AgnosticConfig, AgnosticTeacher, AgnosticTeacher)
+register_teacher(AssistiveConfig, AssistiveTeacher, NeuralAssistiveTeacher)
+register_teacher(SyntheticConfig, SyntheticTeacher, None)
+register_teacher(BlackboxConfig, BlackboxTeacher, BlackboxTeacher)
+register_teacher(CurriculumConfig, CurriculumTeacher, CurriculumTeacher)
 # The assistive teacher's options that only its limited-feedback version (feedback=rollouts) reads.
 _ROLLOUT_OPTIONS = ("rollouts", "forget", "fit_iters", "init_iters", "fit_lr", "eta0")
 
@@ -705,9 +727,10 @@ _ROLLOUT_OPTIONS = ("rollouts", "forget", "fit_iters", "init_iters", "fit_lr", "
 def make_teacher(name: str, ctx: TeachingContext, **options) -> Teacher:
     """Build a teacher by name (one of :data:`TEACHERS`) for the learner ``ctx`` is made for:
     a context with ``occupancy`` set teaches a learner that needs ``rho_xi``."""
-    if name not in _CLASSES:
-        raise ValueError(f"teacher.name: unknown teacher {name!r}; expected one of {TEACHERS}")
-    cls = _CLASSES[name][ctx.occupancy is not None]
+    if name not in TEACHERS:
+        raise ValueError(f"teacher.name: unknown teacher {name!r}; expected one of {list(TEACHERS)}")
+    spec = TEACHERS[name]
+    cls = spec.occupancy if ctx.occupancy is not None else spec.linear
     if name == "assistive":
         options = dict(options)
         feedback = options.pop("feedback", "omniscient")

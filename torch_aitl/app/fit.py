@@ -19,10 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..config import (
-    DTYPES, ConfigError, NeuralRewardConfig, _build, _check_device, _fail, _group, _mapping_of, boolean, integer, one_of,
-    opt, string,
-)
+from ..checks import ConfigError, boolean, fail, integer, mapping_of, one_of, opt, string
+from ..config import DTYPES, NeuralRewardConfig, build_section, check_device, load_group
 from ..envs.tabular_config import NpzEnvConfig, required
 from ..fit import HISTORY_COLUMNS, FitOptions, FitResult, fit_reward
 from ..mdp import Tensor
@@ -167,17 +165,17 @@ def load_fit_config(cfg: Any) -> FitAppConfig:
     Raises:
         ConfigError: the first invalid value, naming its key.
     """
-    raw = _mapping_of(cfg)
+    raw = mapping_of(cfg)
     implied: dict = {}
-    env = _group("env", raw.pop("env", None), "npz", implied)
+    env = load_group("env", raw.pop("env", None), "npz", implied)
     # What selecting env=npz / env=gym sets for train.py (init_tasks, learner.radius) means nothing to
     # a fit: Hydra composed it in; drop it where it is exactly what the option set.
     for over in implied.values():
         for k, v in over.items():
             if raw.get(k) == v:
                 raw.pop(k)
-    reward = _group("reward", raw.pop("reward", None), "linear", implied)
-    c = _build(FitAppConfig, raw, "")
+    reward = load_group("reward", raw.pop("reward", None), "linear", implied)
+    c = build_section(FitAppConfig, raw, "")
     c.env, c.reward = env, reward
     demos = next(f for f in fields(FitAppConfig) if f.name == "demos")
     demos.metadata["check"]("demos", c.demos)  # mandatory: _build checks given values, not defaults
@@ -187,10 +185,10 @@ def load_fit_config(cfg: Any) -> FitAppConfig:
         env.check()
     reward.check()
     if c.fit.features is not None and not c.fit.state_action:
-        _fail("fit.features", c.fit.features, "null unless fit.state_action=true (a state reward uses the world's features)")
+        fail("fit.features", c.fit.features, "null unless fit.state_action=true (a state reward uses the world's features)")
     if reward.neural and c.fit.state_action:
-        _fail("fit.state_action", True, f"false with reward={reward.name} (a reward network gives state rewards)")
-    _check_device(c.device)
+        fail("fit.state_action", True, f"false with reward={reward.name} (a reward network gives state rewards)")
+    check_device(c.device)
     return c
 
 
@@ -220,7 +218,7 @@ def run_fit(c: FitAppConfig, out_dir: str) -> tuple[FitResult, dict[str, str]]:
     """Build the world, read the demonstrations, fit, write the outputs into ``out_dir``."""
     from ..demonstrations import load_demonstrations
 
-    dtype = {"float64": torch.float64, "float32": torch.float32}[c.dtype]
+    dtype = DTYPES[c.dtype]
     world = c.env.build(dtype=dtype, device=c.device)
     try:
         demos = load_demonstrations(c.demos, world.mdp)

@@ -19,6 +19,8 @@ from .gridworld import Gridworld, make_gridworld
 from .tabular import TabularWorld
 from .variants import Interaction, NonlinearCarWorld, make_nonlinear_car_world
 
+from . import tabular_config  # noqa: E402,F401,I001  (registers env=npz and env=gym with torch_aitl.config)
+
 __all__ = [
     "ACTIONS", "CELL_TYPES", "DEFAULT_LANES", "FEATURE_NAMES", "TABLE1_WEIGHTS",
     "World", "WorldBase", "CarWorld", "NonlinearCarWorld", "Interaction", "LaneSpec", "ObjectSpec",

@@ -1,7 +1,7 @@
 """``env=npz`` and ``env=gym``: any tabular MDP as a world of the command line.
 
 The two config schemas of :class:`~torch_aitl.envs.tabular.TabularWorld`, registered with
-:func:`torch_aitl.config.register_env` when :mod:`torch_aitl.config` is imported:
+:func:`torch_aitl.config.register_env` when :mod:`torch_aitl.envs` is imported:
 
 * ``env=npz env.path=M.npz``: an ``.npz`` in :mod:`torch_aitl.io`'s format plus the optional
   arrays of :data:`~torch_aitl.envs.tabular.NPZ_EXTRAS` (:meth:`TabularWorld.from_npz`);
@@ -24,9 +24,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..config import (
-    IMPLIED, ConfigError, EnvConfig, _fail, boolean, integer, number, number_list, opt, optional, register_env,
-)
+from ..checks import ConfigError, boolean, fail, integer, number, number_list, opt, optional
+from ..config import IMPLIED, EnvConfig, register_env
 
 __all__ = ["GYM_INSTALL_HINT", "TABULAR_IMPLIED", "NpzEnvConfig", "GymEnvConfig", "required"]
 
@@ -39,7 +38,7 @@ def required(what: str):
 
     def check(key, v):
         if not isinstance(v, str) or not v or v == _MISSING:
-            _fail(key, v, what)
+            fail(key, v, what)
         return v
 
     return check
@@ -47,7 +46,7 @@ def required(what: str):
 
 def _path(key, v):
     if not isinstance(v, str) or not v:
-        _fail(key, v, "a file path, or null")
+        fail(key, v, "a file path, or null")
     return v
 
 
@@ -55,19 +54,19 @@ def _tasks(key, v):
     """A list of start states (one task each) or a list of groups of start states."""
     expected = "a list of start states (one task each) or of lists of start states, e.g. [[0, 1], [5]]"
     if not isinstance(v, (list, tuple)) or not v:
-        _fail(key, v, expected)
+        fail(key, v, expected)
     out = []
     for g in v:
         group = list(g) if isinstance(g, (list, tuple)) else [g]
         if not group or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in group):
-            _fail(key, v, expected)
+            fail(key, v, expected)
         out.append([int(s) for s in group])
     return out
 
 
 def _mapping(key, v):
     if not isinstance(v, Mapping):
-        _fail(key, v, "a mapping of gymnasium.make keyword arguments, e.g. {is_slippery: false}")
+        fail(key, v, "a mapping of gymnasium.make keyword arguments, e.g. {is_slippery: false}")
     return dict(v)
 
 
@@ -75,7 +74,7 @@ def _check_tasks(tasks: list | None, num_states: int) -> None:
     for k, group in enumerate(tasks or []):
         for s in group:
             if s >= num_states:
-                _fail(f"env.tasks[{k}]", group, f"state indices in 0..{num_states - 1}")
+                fail(f"env.tasks[{k}]", group, f"state indices in 0..{num_states - 1}")
 
 
 def _max_norm(phi: np.ndarray) -> float:
@@ -111,23 +110,23 @@ class NpzEnvConfig(EnvConfig):
         try:
             archive = np.load(self.path, allow_pickle=False)
         except (OSError, ValueError) as err:
-            _fail("env.path", self.path, f"a readable .npz in torch_aitl.io's format ({type(err).__name__}: {err})")
+            fail("env.path", self.path, f"a readable .npz in torch_aitl.io's format ({type(err).__name__}: {err})")
         if not isinstance(archive, np.lib.npyio.NpzFile):
-            _fail("env.path", self.path, "an .npz archive (it holds a single .npy array)")
+            fail("env.path", self.path, "an .npz archive (it holds a single .npy array)")
         with archive:
             keys = set(archive.files)
             try:
                 arrays = {k: archive[k] for k in ("features", "initial", "terminal", "gamma", "true_weights",
                                                   "true_reward", "tasks", "feature_names") if k in keys}
             except ValueError as err:
-                _fail("env.path", self.path, f"an .npz without object arrays ({err})")
+                fail("env.path", self.path, f"an .npz without object arrays ({err})")
         missing = [k for k in ("features", "initial", "gamma") if k not in keys]
         if not ({"transitions"} <= keys or {"next_states", "next_probs"} <= keys):
             missing.append("transitions (or next_states and next_probs)")
         if missing:
-            _fail("env.path", self.path, f"an .npz in torch_aitl.io's format (missing {', '.join(missing)})")
+            fail("env.path", self.path, f"an .npz in torch_aitl.io's format (missing {', '.join(missing)})")
         if arrays["features"].ndim != 2:
-            _fail("env.path", self.path, f"`features` of shape (S, d), got {arrays['features'].shape}")
+            fail("env.path", self.path, f"`features` of shape (S, d), got {arrays['features'].shape}")
         self.__dict__["_cache"] = arrays
         return arrays
 
@@ -149,9 +148,9 @@ class NpzEnvConfig(EnvConfig):
         a = self._arrays()
         S, d = a["features"].shape
         if self.true_weights is not None and len(self.true_weights) != d:
-            _fail("env.true_weights", self.true_weights, f"{d} numbers (one per feature of {self.path})")
+            fail("env.true_weights", self.true_weights, f"{d} numbers (one per feature of {self.path})")
         if expert and self.true_weights is None and "true_weights" not in a and "true_reward" not in a:
-            _fail("env.true_weights", None, f"{d} numbers: {self.path} has neither `true_weights` nor `true_reward`, "
+            fail("env.true_weights", None, f"{d} numbers: {self.path} has neither `true_weights` nor `true_reward`, "
                   "so the expert's reward must be given (env.true_weights=[...])")
         _check_tasks(self.tasks, S)
 
@@ -223,9 +222,9 @@ class GymEnvConfig(EnvConfig):
             env = gymnasium.make(self.id, **(self.make_kwargs or {}))
         except Exception as err:  # gymnasium raises its own error types for unknown ids and arguments
             msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-            _fail("env.id", self.id, f"an id gymnasium.make accepts with env.make_kwargs={self.make_kwargs or {}} ({msg})")
+            fail("env.id", self.id, f"an id gymnasium.make accepts with env.make_kwargs={self.make_kwargs or {}} ({msg})")
         if not hasattr(env.unwrapped, "P"):
-            _fail("env.id", self.id, "a toy-text environment with a transition table env.unwrapped.P "
+            fail("env.id", self.id, "a toy-text environment with a transition table env.unwrapped.P "
                   "(FrozenLake-v1, CliffWalking-v1, Taxi-v3, ...)")
         self.__dict__["_made"] = env
         return env
@@ -238,9 +237,9 @@ class GymEnvConfig(EnvConfig):
             try:
                 cached = np.load(self.features, allow_pickle=False)
             except (OSError, ValueError) as err:
-                _fail("env.features", self.features, f"a readable .npy of shape (S, d) ({type(err).__name__}: {err})")
+                fail("env.features", self.features, f"a readable .npy of shape (S, d) ({type(err).__name__}: {err})")
             if not isinstance(cached, np.ndarray) or cached.ndim != 2 or not np.issubdtype(cached.dtype, np.number):
-                _fail("env.features", self.features, "a numeric .npy array of shape (S, d)")
+                fail("env.features", self.features, "a numeric .npy array of shape (S, d)")
             self.__dict__["_phi"] = cached
         return cached
 
@@ -251,7 +250,7 @@ class GymEnvConfig(EnvConfig):
         S = self._num_states()
         phi = self._features()
         if phi is not None and phi.shape[0] != S:
-            _fail("env.features", self.features, f"an (S, d) array with S = {S} (the states of {self.id})")
+            fail("env.features", self.features, f"an (S, d) array with S = {S} (the states of {self.id})")
         _check_tasks(self.tasks, S)
 
     def num_tasks(self) -> int | None:
