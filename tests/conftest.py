@@ -78,7 +78,7 @@ def wait_for_checkpoint(path, step, proc, timeout=240):
     """Block until the checkpoint at ``path`` holds ``step`` or later, while ``proc`` still runs."""
     import time
 
-    from torch_aitl.app.runner import load_checkpoint
+    from torch_aitl.app.checkpoints import load_checkpoint
 
     deadline = time.time() + timeout
     while time.time() < deadline and proc.poll() is None:

@@ -22,7 +22,7 @@ from torch_aitl.demonstrations import discounted_feature_counts, sample_trajecto
 from torch_aitl.envs.tabular import TabularWorld
 from torch_aitl.evaluation import feature_expectations, policy_value
 from torch_aitl.experiment import build_experiment
-from torch_aitl.io import save_mdp
+from torch_aitl.mdp_io import save_mdp
 from torch_aitl.mdp import TabularMDP
 from torch_aitl.planning import soft_value_iteration
 from torch_aitl.targets import fisher_matrix, identifiable_projector
@@ -342,7 +342,7 @@ def test_an_interrupted_run_on_a_world_with_cycles_resumes_to_identical_metrics(
 
     from hydra import compose, initialize_config_dir
 
-    from torch_aitl.app import runner
+    from torch_aitl.app import checkpoints, runner
 
     m = write_world(tmp_path / "M.npz")
     for teacher in (["teacher=assistive"], ["teacher=assistive", "teacher.feedback=rollouts"]):
@@ -374,7 +374,7 @@ def test_an_interrupted_run_on_a_world_with_cycles_resumes_to_identical_metrics(
             mp.setattr(runner, "build_experiment", build_and_arm)
             out = runner.run(cfg(), str(cut))
         assert out["interrupted"] and out["step"] == 6
-        state = runner.load_checkpoint(str(cut / "checkpoint.pt"))
+        state = checkpoints.load_checkpoint(str(cut / "checkpoint.pt"))
         assert "V" in state["learner"]  # the warm start travels
         runner.run(cfg([f"resume={cut}"]), str(cut), overrides=[f"resume={cut}"])
         assert (cut / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()

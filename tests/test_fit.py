@@ -270,7 +270,7 @@ def test_frozen_lake_from_files_end_to_end(tmp_path):
     # (slippery, cyclic) with one-hot state features: the condition holds per state.
     gymnasium = pytest.importorskip("gymnasium")
     from torch_aitl.demonstrations import load_demonstrations, save_demonstrations
-    from torch_aitl.io import save_mdp
+    from torch_aitl.mdp_io import save_mdp
 
     lake = TabularWorld.from_gymnasium(gymnasium.make("FrozenLake-v1"), gamma=0.9)
     save_mdp(tmp_path / "M.npz", lake.mdp)

@@ -11,7 +11,7 @@ import torch
 from torch_aitl import soft_value_iteration
 from torch_aitl.envs import gym_env
 from torch_aitl.envs.gym_env import make_car_env
-from torch_aitl.io import mdp_from_gymnasium
+from torch_aitl.mdp_io import mdp_from_gymnasium
 
 
 @pytest.fixture
@@ -46,8 +46,8 @@ def test_missing_gymnasium_raises_install_hint(monkeypatch):
 
 def test_importing_never_imports_gymnasium():
     code = (
-        "import sys, torch_aitl, torch_aitl.io, torch_aitl.envs, torch_aitl.envs.gym_env\n"
-        "torch_aitl.io.mdp_from_gymnasium({0: {0: [(1.0, 0, 0.0, False)]}})\n"
+        "import sys, torch_aitl, torch_aitl.mdp_io, torch_aitl.envs, torch_aitl.envs.gym_env\n"
+        "torch_aitl.mdp_io.mdp_from_gymnasium({0: {0: [(1.0, 0, 0.0, False)]}})\n"
         "assert 'gymnasium' not in sys.modules, 'gymnasium was imported'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

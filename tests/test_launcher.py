@@ -16,7 +16,7 @@ from conftest import wait_for_checkpoint
 from hydra import compose, initialize_config_dir
 
 from torch_aitl.app.launcher import _groups, batch_key
-from torch_aitl.app.runner import load_checkpoint
+from torch_aitl.app.checkpoints import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
@@ -165,7 +165,7 @@ def test_a_tabular_sweep_too_big_to_batch_runs_one_job_at_a_time(tmp_path):
     sweep = tmp_path / "sweep"
     args = ["-m", "seed=1,2", "env=npz", f"env.path={world}", "teacher=assistive", "steps=3", f"hydra.sweep.dir={sweep}",
             "logging.figures=false", "logging.tensorboard=false", *FAST]
-    code = ("import runpy, sys; import torch_aitl.app.runner as r; r.available_memory = lambda: int(1.1 * 2**30)\n"
+    code = ("import runpy, sys; import torch_aitl.app.resources as r; r.available_memory = lambda: int(1.1 * 2**30)\n"
             f"sys.argv = ['train.py', *{args!r}]\n"
             f"runpy.run_path({str(ROOT / 'train.py')!r}, run_name='__main__')\n")
     res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300, env=ENV)

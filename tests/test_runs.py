@@ -17,10 +17,12 @@ import pytest
 from conftest import wait_for_checkpoint
 from hydra import compose, initialize_config_dir
 
-from torch_aitl.app import runner
+from torch_aitl.app import job, resources, runner
 from torch_aitl.app.records import read_metrics, tensorboard_last_step
 from torch_aitl.app.rundir import RunDirLocked, lock_run_dir
-from torch_aitl.app.runner import check_memory, load_checkpoint, resume_conflicts, run
+from torch_aitl.app.checkpoints import load_checkpoint, resume_conflicts
+from torch_aitl.app.resources import check_memory
+from torch_aitl.app.runner import run
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
@@ -310,7 +312,7 @@ def test_a_run_directory_elsewhere_than_the_resumed_one_is_refused(tmp_path, par
 
 def test_memory_estimate_refuses_naming_runs(monkeypatch):
     cfg = _compose(["runs=100000"])
-    monkeypatch.setattr(runner, "available_memory", lambda: 2 << 30)
+    monkeypatch.setattr(resources, "available_memory", lambda: 2 << 30)
     with pytest.raises(ValueError, match=r"runs=100000 .*needs about [0-9.]+ GiB .*2\.0 GiB available"):
         check_memory(cfg)
     check_memory(_compose([]))  # the paper's size fits
@@ -320,7 +322,7 @@ def test_memory_estimate_refuses_naming_runs(monkeypatch):
 def test_memory_estimate_bounds_the_measured_peak():
     """The estimate is an upper bound on the real peak (RSS) and not a wild one."""
     code = ("import resource, sys; from hydra import compose, initialize_config_dir; from torch_aitl.experiment import "
-            "build_experiment; from torch_aitl.app.runner import estimate_memory\n"
+            "build_experiment; from torch_aitl.app.resources import estimate_memory\n"
             f"with initialize_config_dir(config_dir={str(ROOT / 'conf')!r}, version_base='1.3'):\n"
             "    cfg = compose('config', overrides=sys.argv[1:])\n"
             "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
@@ -339,7 +341,7 @@ def _grid_npz(path, n=12):
     import numpy as np
 
     from torch_aitl.envs.gridworld import make_gridworld
-    from torch_aitl.io import save_mdp
+    from torch_aitl.mdp_io import save_mdp
 
     w = make_gridworld(n, gamma=0.99, seed=0)
     save_mdp(path, w.mdp)
@@ -354,15 +356,15 @@ def test_a_tabular_world_is_sized_once_built_and_refused_before_its_target(tmp_p
 
     world_cfg = ["env=npz", f"env.path={_grid_npz(tmp_path / 'g.npz')}", "steps=3"]
     cfg = _compose(world_cfg)
-    assert runner.estimate_memory(cfg) is None  # not from the config alone
+    assert resources.estimate_memory(cfg) is None  # not from the config alone
     world = build_world(cfg)
-    sizes = {t: runner.estimate_memory(_compose([*world_cfg, f"teacher={t}"]), world)
+    sizes = {t: resources.estimate_memory(_compose([*world_cfg, f"teacher={t}"]), world)
              for t in ("assistive", "agnostic", "curriculum")}
     assert sizes["agnostic"] < sizes["assistive"] < sizes["curriculum"]  # no pool < a pool < a pool and its codes
-    more = runner.estimate_memory(_compose([*world_cfg, "runs=60"]), world)
+    more = resources.estimate_memory(_compose([*world_cfg, "runs=60"]), world)
     assert more - sizes["assistive"] >= 30 * 8 * 3 * world.mdp.num_states * (world.mdp.num_actions + 2 * 8)
     big = _compose([*world_cfg, "runs=100000"])
-    monkeypatch.setattr(runner, "available_memory", lambda: 2 << 30)
+    monkeypatch.setattr(resources, "available_memory", lambda: 2 << 30)
     monkeypatch.setattr(runner, "build_experiment", lambda *a, **k: pytest.fail("built past the memory check"))
     with pytest.raises(ValueError, match=r"runs=100000 .*needs about [0-9.]+ GiB .*2\.0 GiB available"):
         run(big, str(tmp_path / "run"))
@@ -373,7 +375,7 @@ def test_tabular_memory_estimate_bounds_the_measured_peak(tmp_path):
     """On a gridworld with cycles the estimate bounds the peak RSS of a whole train.py run, and not wildly."""
     path = _grid_npz(tmp_path / "g.npz", n=20)
     code = ("import sys; from hydra import compose, initialize_config_dir; from torch_aitl.experiment import "
-            "build_world; from torch_aitl.app.runner import estimate_memory\n"
+            "build_world; from torch_aitl.app.resources import estimate_memory\n"
             f"with initialize_config_dir(config_dir={str(ROOT / 'conf')!r}, version_base='1.3'):\n"
             "    cfg = compose('config', overrides=sys.argv[1:])\n"
             "print(estimate_memory(cfg, build_world(cfg)))")
@@ -407,13 +409,13 @@ def test_train_refuses_a_run_too_big_for_memory_before_computing(tmp_path):
 def _block_steps(monkeypatch, overrides, tmp_path):
     """The steps at which a run writes its blocks (and checkpoints), and its metrics.csv bytes."""
     steps = []
-    write = runner._Job.checkpoint
+    write = job.Job.checkpoint
 
     def recording(self, **kw):
         steps.append(self.exp.t)
         return write(self, **kw)
 
-    monkeypatch.setattr(runner._Job, "checkpoint", recording)
+    monkeypatch.setattr(job.Job, "checkpoint", recording)
     run(_compose([*SMALL, *overrides]), str(tmp_path))
     return steps, (tmp_path / "metrics.csv").read_bytes()
 

@@ -10,7 +10,7 @@ import torch
 
 from torch_aitl.envs.tabular import TabularWorld, effective_horizon
 from torch_aitl.evaluation import feature_expectations, policy_reward, policy_value
-from torch_aitl.io import save_mdp
+from torch_aitl.mdp_io import save_mdp
 from torch_aitl.mdp import TabularMDP
 
 gymnasium = pytest.importorskip("gymnasium")

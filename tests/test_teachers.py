@@ -128,7 +128,7 @@ def _grid_file(tmp_path, n=4):
     import numpy as np
 
     from torch_aitl.envs.gridworld import make_gridworld
-    from torch_aitl.io import save_mdp
+    from torch_aitl.mdp_io import save_mdp
 
     world = make_gridworld(n, gamma=0.9, seed=0)
     path = tmp_path / "grid.npz"

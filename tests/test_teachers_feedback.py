@@ -112,7 +112,7 @@ def _cfg(**teacher):
 
 def _resumed(exp, cfg, tmp_path):
     """A new experiment of ``cfg`` loaded from ``exp``'s state as a checkpoint holds it
-    (runner.save_checkpoint: learner, teacher and the run streams' states, saved and loaded with
+    (checkpoints.save_checkpoint: learner, teacher and the run streams' states, saved and loaded with
     ``weights_only=True``: tensors and ints only)."""
     state = (exp.learner.state_dict(), exp.teacher.state_dict(), exp.teacher.ctx.streams.state_dict(), exp.t)
     torch.save(state, tmp_path / "state.pt")

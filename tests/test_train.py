@@ -15,7 +15,7 @@ from hydra import compose, initialize_config_dir
 
 from torch_aitl.config import ConfigError, validate
 from torch_aitl.experiment import build_experiment
-from torch_aitl.app.runner import load_checkpoint
+from torch_aitl.app.checkpoints import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # small tensors: one thread, robust to shared cores

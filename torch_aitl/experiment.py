@@ -317,7 +317,7 @@ def _world_key(c: Config) -> tuple:
 def build_world(cfg: Any, *, shared: dict | None = None) -> World:
     """The world of ``cfg``, the first thing :func:`build_experiment` builds (with ``shared``, the
     cache both take: built once per ``env`` section), e.g. to size a run up front
-    (:func:`torch_aitl.app.runner.check_memory`) before the target and the teacher's pools exist."""
+    (:func:`torch_aitl.app.resources.check_memory`) before the target and the teacher's pools exist."""
     c = load_config(cfg)
     return _memo(shared, _world_key(c), lambda: make_world(c.env, dtype=c.torch_dtype, device=c.device))
 

@@ -188,9 +188,20 @@ class TeachersReport(Callback):
         print(f"teachers report: {os.path.join(sweep_dir, 'teachers')} ({len(report['teachers'])} teachers)")
 
 
+def main(argv: list[str] | None = None) -> int:
+    """``python -m torch_aitl.app.comparison <sweep dir> [--no-scot]``: the comparison of an ``experiment=teachers`` sweep."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m torch_aitl.app.comparison",
+                                     description="Write the teachers' comparison of a -m experiment=teachers sweep "
+                                                 "into <sweep dir>/teachers.")
+    parser.add_argument("sweep_dir", help="the sweep's directory (hydra.sweep.dir)")
+    parser.add_argument("--no-scot", action="store_true", help="leave out SCOT's row")
+    args = parser.parse_args(argv)
+    comparison_report(args.sweep_dir, scot=not args.no_scot)
+    print((Path(args.sweep_dir) / "teachers" / "table.md").read_text())
+    return 0
+
+
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if a != "--no-scot"]
-    if len(args) != 1:
-        sys.exit("usage: python -m torch_aitl.app.comparison <sweep dir> [--no-scot]")
-    comparison_report(args[0], scot="--no-scot" not in sys.argv)
-    print((Path(args[0]) / "teachers" / "table.md").read_text())
+    sys.exit(main())

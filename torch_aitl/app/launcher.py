@@ -66,7 +66,8 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: 
     import torch
 
     from ..config import ConfigError, validate
-    from .runner import check_memory, run, run_many
+    from .resources import check_memory
+    from .runner import run, run_many
 
     locks = []
     try:
@@ -137,13 +138,16 @@ def _fits(cfgs: Sequence[DictConfig], worlds: dict) -> bool:
     run one at a time). Worlds that the config alone cannot size (``env=npz``, ``env=gym``) are
     built for it, into ``worlds`` (:func:`~torch_aitl.experiment.build_world`'s cache), which the
     batched program then uses."""
+    from ..checks import ConfigError
     from ..experiment import build_world
-    from .runner import check_memory, estimate_memory
+    from .resources import check_memory, estimate_memory
 
     try:
         check_memory(list(cfgs))
         if any(estimate_memory(c) is None for c in cfgs):
             check_memory(list(cfgs), [build_world(c, shared=worlds) for c in cfgs])
+    except ConfigError:  # a bad config: the batched program refuses the whole group before it runs anything
+        return True
     except (ValueError, TypeError, AttributeError):
         worlds.clear()  # each job builds its own when it runs alone
         return False

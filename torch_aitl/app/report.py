@@ -124,9 +124,7 @@ def paper_report(sweep_dir: str, *, partial: bool = False) -> dict[str, Any]:
     Refuses (:class:`UnfinishedJobs`) a sweep with unfinished jobs; with ``partial=True`` their
     curves, table rows and ``report.json`` entries are marked UNFINISHED.
 
-    The two figures are drawn at once in the figure process the sweep's jobs drew theirs in, if it
-    was kept (:meth:`torch_aitl.app.runner.FigureWorker.keep`: matplotlib imported and warm, both
-    cores), else here; after a sweep, the jobs' metrics are read from the rows in memory
+    After a sweep, the jobs' metrics are read from the rows in memory
     (:func:`torch_aitl.app.records.read_metrics`).
     """
     jobs = collect_jobs(sweep_dir, partial=partial, columns=COLUMNS)
@@ -203,18 +201,20 @@ class PaperReport(Callback):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    partial = "--partial" in args
-    rest = [a for a in args if a != "--partial"]
-    if len(rest) != 1:
-        print("usage: aitl-report <sweep dir> [--partial]", file=sys.stderr)
-        return 2
+    """``aitl-report <sweep dir> [--partial]``: the paper report of a finished ``-m experiment=paper`` sweep."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="aitl-report", description="Write the paper report (figure2.png, "
+                                     "figure3.png, table.md, report.json) of a -m experiment=paper sweep into <sweep dir>/paper.")
+    parser.add_argument("sweep_dir", help="the sweep's directory (hydra.sweep.dir)")
+    parser.add_argument("--partial", action="store_true", help="report unfinished jobs too, marked UNFINISHED")
+    args = parser.parse_args(argv)
     try:
-        paper_report(rest[0], partial=partial)
+        paper_report(args.sweep_dir, partial=args.partial)
     except UnfinishedJobs as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    print((Path(rest[0]) / "paper" / "table.md").read_text())
+    print((Path(args.sweep_dir) / "paper" / "table.md").read_text())
     return 0
 
 

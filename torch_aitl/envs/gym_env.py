@@ -7,7 +7,7 @@ One step from state ``s`` with action ``a``: the reward is the world's true rewa
 state the car leaves, as the paper's ``V^xi = sum_tau gamma^tau R(s_tau)``), the next state is
 drawn from ``T(. | s, a)`` and the episode terminates on reaching the terminal state: exactly
 ``rows`` (10) steps from any start cell. The environment's ``P`` is the gymnasium toy-text table
-of the same dynamics, so :func:`torch_aitl.io.mdp_from_gymnasium` turns it back into the MDP.
+of the same dynamics, so :func:`torch_aitl.mdp_io.mdp_from_gymnasium` turns it back into the MDP.
 """
 
 from __future__ import annotations

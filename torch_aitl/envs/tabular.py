@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..io import load_mdp, mdp_from_gymnasium
+from ..mdp_io import load_mdp, mdp_from_gymnasium
 from ..mdp import TabularMDP, Tensor
 
 __all__ = ["HORIZON_TAIL", "NPZ_EXTRAS", "TabularWorld", "effective_horizon"]
@@ -45,7 +45,7 @@ __all__ = ["HORIZON_TAIL", "NPZ_EXTRAS", "TabularWorld", "effective_horizon"]
 #: Discount weight ``gamma^H`` that a default horizon may leave out (see :func:`effective_horizon`).
 HORIZON_TAIL = 1e-3
 
-#: Optional arrays a world's ``.npz`` may carry besides those of :func:`torch_aitl.io.save_mdp`.
+#: Optional arrays a world's ``.npz`` may carry besides those of :func:`torch_aitl.mdp_io.save_mdp`.
 NPZ_EXTRAS = {
     "true_weights": "(d,) float: the expert's reward weights, reward <w, phi(s)>",
     "true_reward": "(S,) or (S, A) float: the expert's reward itself (instead of true_weights)",
@@ -206,13 +206,13 @@ class TabularWorld:
     @classmethod
     def from_npz(cls, path: str | os.PathLike, *, true_weights: Any = None, tasks: Any = None,
                  horizon: int | None = None, dtype: torch.dtype | None = torch.float64, device: Any = None) -> "TabularWorld":
-        """Read a world from an ``.npz``: the arrays of :func:`torch_aitl.io.save_mdp` plus :data:`NPZ_EXTRAS`.
+        """Read a world from an ``.npz``: the arrays of :func:`torch_aitl.mdp_io.save_mdp` plus :data:`NPZ_EXTRAS`.
 
         ``true_weights``, ``tasks`` and ``horizon`` given here override the file's. ``dtype``:
         float64 by default (IRL fits need its precision); ``None`` keeps the stored features' dtype.
 
         Raises:
-            ValueError: naming the array and what was expected, for anything :func:`~torch_aitl.io.load_mdp`
+            ValueError: naming the array and what was expected, for anything :func:`~torch_aitl.mdp_io.load_mdp`
                 rejects and for a malformed optional array.
         """
         try:
@@ -277,7 +277,7 @@ class TabularWorld:
                        **make_kwargs: Any) -> "TabularWorld":
         """A world from a gymnasium toy-text environment (FrozenLake, CliffWalking, Taxi) or its id.
 
-        The MDP comes from :func:`torch_aitl.io.mdp_from_gymnasium` on ``env.unwrapped``, with
+        The MDP comes from :func:`torch_aitl.mdp_io.mdp_from_gymnasium` on ``env.unwrapped``, with
         one-hot state features unless ``features (S, d)`` are given; the expert's reward is the
         environment's expected reward ``r(s, a) = E[R | s, a]`` (a state reward ``(S,)`` if it
         does not depend on the action, with ``true_weights`` when that is linear in the features).

@@ -3,7 +3,7 @@
 The two config schemas of :class:`~torch_aitl.envs.tabular.TabularWorld`, registered with
 :func:`torch_aitl.config.register_env` when :mod:`torch_aitl.envs` is imported:
 
-* ``env=npz env.path=M.npz``: an ``.npz`` in :mod:`torch_aitl.io`'s format plus the optional
+* ``env=npz env.path=M.npz``: an ``.npz`` in :mod:`torch_aitl.mdp_io`'s format plus the optional
   arrays of :data:`~torch_aitl.envs.tabular.NPZ_EXTRAS` (:meth:`TabularWorld.from_npz`);
 * ``env=gym env.id=FrozenLake-v1``: a gymnasium toy-text environment (:meth:`TabularWorld.from_gymnasium`;
   gymnasium is an optional extra, and its absence is a one-line config error).
@@ -83,11 +83,11 @@ def _max_norm(phi: np.ndarray) -> float:
 
 @dataclass
 class NpzEnvConfig(EnvConfig):
-    """An MDP from an ``.npz`` (``torch_aitl.io.save_mdp``'s arrays plus ``true_weights``, ``true_reward``,
+    """An MDP from an ``.npz`` (``torch_aitl.mdp_io.save_mdp``'s arrays plus ``true_weights``, ``true_reward``,
     ``horizon``, ``tasks``, ``feature_names``, ``grid_shape``, ``action_names``); docs/own-mdp-cli.md."""
 
     name: str = opt("npz", required("a world name"), "a tabular MDP from an .npz file")
-    path: str = opt(_MISSING, required("the path of an .npz in torch_aitl.io's format (env.path=M.npz)"),
+    path: str = opt(_MISSING, required("the path of an .npz in torch_aitl.mdp_io's format (env.path=M.npz)"),
                     "the .npz file (mandatory)")
     true_weights: list | None = opt(None, optional(number_list),
                                     "the expert's reward weights (d,); null: the file's true_weights or true_reward")
@@ -110,7 +110,7 @@ class NpzEnvConfig(EnvConfig):
         try:
             archive = np.load(self.path, allow_pickle=False)
         except (OSError, ValueError) as err:
-            fail("env.path", self.path, f"a readable .npz in torch_aitl.io's format ({type(err).__name__}: {err})")
+            fail("env.path", self.path, f"a readable .npz in torch_aitl.mdp_io's format ({type(err).__name__}: {err})")
         if not isinstance(archive, np.lib.npyio.NpzFile):
             fail("env.path", self.path, "an .npz archive (it holds a single .npy array)")
         with archive:
@@ -124,7 +124,7 @@ class NpzEnvConfig(EnvConfig):
         if not ({"transitions"} <= keys or {"next_states", "next_probs"} <= keys):
             missing.append("transitions (or next_states and next_probs)")
         if missing:
-            fail("env.path", self.path, f"an .npz in torch_aitl.io's format (missing {', '.join(missing)})")
+            fail("env.path", self.path, f"an .npz in torch_aitl.mdp_io's format (missing {', '.join(missing)})")
         if arrays["features"].ndim != 2:
             fail("env.path", self.path, f"`features` of shape (S, d), got {arrays['features'].shape}")
         self.__dict__["_cache"] = arrays

@@ -1,4 +1,4 @@
-"""Tests for torch_aitl/io.py: the .npz format and gymnasium-style P tables."""
+"""Tests for torch_aitl/mdp_io.py: the .npz format and gymnasium-style P tables."""
 
 import pickle
 
@@ -8,7 +8,7 @@ import torch
 
 from torch_aitl import TabularMDP, feature_expectations, soft_value_iteration, value_iteration
 from torch_aitl.evaluation import policy_value
-from torch_aitl.io import load_mdp, mdp_from_gymnasium, save_mdp
+from torch_aitl.mdp_io import load_mdp, mdp_from_gymnasium, save_mdp
 
 
 def _small_mdp(*, sparse: bool, dtype=torch.float64) -> TabularMDP:
