@@ -803,3 +803,4 @@ def validate(cfg: Any) -> Config | None:
 
 register()
 from .envs import tabular_config  # noqa: E402,F401  (registers env=npz and env=gym; it imports this module)
+from .envs import benchmark_config  # noqa: E402,F401  (registers env=objectworld and env=binaryworld)
