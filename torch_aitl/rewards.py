@@ -29,7 +29,7 @@ from torch.func import functional_call, jacrev, jvp, vjp, vmap
 
 from .mdp import TabularMDP, Tensor
 
-__all__ = ["ACTIVATIONS", "LinearReward", "MLPReward", "FunctionalReward", "make_reward_model"]
+__all__ = ["ACTIVATIONS", "LinearReward", "MLPReward", "ConvReward", "FunctionalReward", "make_reward_model"]
 
 ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
     "tanh": nn.Tanh,
@@ -142,7 +142,7 @@ class FunctionalReward:
     a module that acts row by row is evaluated once per distinct feature vector (``U`` of them;
     13 of 161 states in the car world) and its Jacobian and Gram matrix are built at that size.
     Whether the module acts row by row is checked once, on the initial parameters; a module that
-    mixes states (e.g. normalises over them) is evaluated on all ``S`` rows.
+    mixes states (e.g. normalises over them, or refuses fewer rows than ``S``) is evaluated on all ``S`` rows.
 
     Args:
         module: maps ``(S, d)`` features to ``(S,)`` rewards; its current parameters are
@@ -175,8 +175,11 @@ class FunctionalReward:
                     f"reward.model: {type(module).__name__} maps features {tuple(self.features.shape)} to shape "
                     f"{tuple(out.shape)}, expected ({mdp.num_states},)"
                 )
-            few = self._call(self.theta0, self.unique_features)
-            self.rowwise = few.shape == self.unique_features.shape[:1] and bool(
+            try:
+                few = self._call(self.theta0, self.unique_features)
+            except (ValueError, RuntimeError):  # a module that reads all S states at once (ConvReward)
+                few = None
+            self.rowwise = few is not None and few.shape == self.unique_features.shape[:1] and bool(
                 torch.allclose(few[self.inverse] * self.mask, out * self.mask, rtol=1e-10, atol=1e-12))
 
     @property
@@ -235,3 +238,54 @@ class FunctionalReward:
         J = vmap(jacrev(self._distinct))(theta)  # (R, U, P)
         G = J @ J.transpose(-1, -2)  # (R, U, U)
         return G[:, self.inverse][:, :, self.inverse] * (self.mask[:, None] * self.mask)
+
+
+class ConvReward(nn.Module):
+    """``R = CNN(phi)`` over a grid: the features of the cells of a ``rows x cols`` grid (state
+    ``r * cols + c`` is cell ``(r, c)``) as ``d`` input channels, convolutions with ``kernel x kernel``
+    filters (zero padding, so the grid keeps its shape), and a ``1 x 1`` convolution to one reward
+    per cell. The same weights at every cell: a reward that is a local rule of the grid
+    (BinaryWorld's count of blue neighbours) is learnt once, not once per cell.
+
+    It mixes states (each cell's reward reads its neighbours' features), so
+    :class:`FunctionalReward` evaluates it on all ``S`` rows.
+
+    Args:
+        num_features: ``d``.
+        grid_shape: ``(rows, cols)``, ``rows * cols = S``.
+        channels: widths of the hidden convolutions.
+        kernel: odd filter size of the hidden convolutions.
+        activation: one of :data:`ACTIVATIONS`.
+    """
+
+    def __init__(self, num_features: int, grid_shape: Sequence[int], channels: Sequence[int] = (16,), kernel: int = 3,
+                 activation: str = "tanh") -> None:
+        super().__init__()
+        if num_features < 1:
+            raise ValueError(f"num_features: expected >= 1, got {num_features}")
+        shape = tuple(int(x) for x in grid_shape)
+        if len(shape) != 2 or min(shape) < 1:
+            raise ValueError(f"reward.model.grid_shape: expected (rows, cols), got {list(grid_shape)}")
+        if kernel < 1 or kernel % 2 == 0:
+            raise ValueError(f"reward.model.kernel: expected an odd filter size, got {kernel}")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"reward.model.activation: unknown {activation!r}; expected one of {sorted(ACTIVATIONS)}")
+        widths = [int(c) for c in channels]
+        if any(c < 1 for c in widths):
+            raise ValueError(f"reward.model.channels: expected positive widths, got {list(channels)}")
+        self.grid_shape = shape
+        layers: list[nn.Module] = []
+        prev = num_features
+        for c in widths:
+            layers += [nn.Conv2d(prev, c, kernel, padding=kernel // 2), ACTIVATIONS[activation]()]
+            prev = c
+        self.net = nn.Sequential(*layers, nn.Conv2d(prev, 1, 1))
+
+    def forward(self, features: Tensor) -> Tensor:
+        """``features (S, d)`` -> ``(S,)``, with ``S = rows * cols``."""
+        rows, cols = self.grid_shape
+        if features.shape[-2] != rows * cols:
+            raise ValueError(f"ConvReward: expected features of the {rows} x {cols} grid's {rows * cols} cells, "
+                             f"got {tuple(features.shape)}")
+        x = features.transpose(-1, -2).reshape(1, -1, rows, cols)  # (1, d, rows, cols)
+        return self.net(x).reshape(rows * cols)

@@ -1,0 +1,57 @@
+"""The IRL benchmark (torch_aitl.irl_benchmark, python -m torch_aitl.benchmark_irl): per-run features
+against one FunctionalReward per world, the protocol's invariants, and the command at a tiny size."""
+
+import os
+
+import pytest
+import torch
+
+from torch_aitl.benchmark_irl import main
+from torch_aitl.envs.objectworld import make_objectworld
+from torch_aitl.irl_benchmark import LayoutReward, run_benchmark
+from torch_aitl.rewards import FunctionalReward, MLPReward
+
+
+def test_layout_reward_is_each_worlds_functional_reward():
+    worlds = [make_objectworld(5, num_objects=4, layout_seed=s) for s in range(3)]
+    torch.manual_seed(0)
+    module = MLPReward(4, hidden=[8]).double()
+    fns = [FunctionalReward(module, w.mdp) for w in worlds]
+    lay = LayoutReward(fns[0], torch.stack([w.mdp.features for w in worlds]))
+    theta = fns[0].theta0 + 0.1 * torch.randn(3, fns[0].num_params)
+    r = lay(theta)
+    for k in range(3):
+        assert torch.allclose(r[k], fns[k](theta[k]), atol=1e-12)
+    u = torch.randn(3, 25)
+    th = theta.clone().requires_grad_()
+    (lay(th) * u).sum().backward()
+    assert torch.allclose(lay.vjp(theta, u), th.grad, atol=1e-12)
+
+
+def test_a_tiny_benchmark_is_deterministic_and_nonnegative():
+    kw = dict(size=5, seeds=range(2), demos=(2, 6), models=("linear", "mlp", "conv"), horizon=8, iters=3,
+              world_options={"num_objects": 4})
+    a, b = run_benchmark("objectworld", **kw), run_benchmark("objectworld", **kw)
+    for m in ("linear", "mlp", "conv"):
+        assert a.train[m].shape == (2, 2) == a.transfer[m].shape
+        assert torch.equal(a.train[m], b.train[m]) and torch.equal(a.transfer[m], b.transfer[m])
+        assert bool((a.train[m] > -1e-9).all()) and bool((a.transfer[m] > -1e-9).all())
+        assert a.rewards[m].shape == (2, 2, 25)
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="world"):
+        run_benchmark("carworld")
+    with pytest.raises(ValueError, match="demos"):
+        run_benchmark("binaryworld", size=4, demos=(8, 4))
+    with pytest.raises(ValueError, match="models"):
+        run_benchmark("binaryworld", size=4, models=("gp",))
+
+
+def test_the_command_writes_table_and_figures(tmp_path):
+    out = str(tmp_path / "bench")
+    res = main(["--size", "8", "--seeds", "2", "--demos", "2", "4", "--iters", "2", "--horizon", "6", "--out", out])
+    assert [r.world for r in res] == ["objectworld", "binaryworld"]
+    table = open(os.path.join(out, "table.md")).read()
+    assert "### binaryworld" in table and "conv train" in table and "| 4 |" in table
+    assert os.path.getsize(os.path.join(out, "evd.png")) > 0 and os.path.getsize(os.path.join(out, "rewards.png")) > 0
