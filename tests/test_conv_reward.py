@@ -11,8 +11,8 @@ from torch_aitl.rewards import ConvReward, FunctionalReward
 
 def loop_conv_reward(module, phi, rows, cols):
     """One hidden 3 x 3 convolution (zero padding) then a 1 x 1 output, cell by cell."""
-    conv, out = module.net[0], module.net[2]
-    W, b, w2, b2 = conv.weight, conv.bias, out.weight[0, :, 0, 0], out.bias[0]
+    conv, out = module.net[0], module.net[2]  # read as plain numbers (no autograd)
+    W, b, w2, b2 = conv.weight.detach(), conv.bias.detach(), out.weight[0, :, 0, 0].detach(), out.bias[0].detach()
     r = torch.zeros(rows * cols, dtype=phi.dtype)
     for i in range(rows):
         for j in range(cols):

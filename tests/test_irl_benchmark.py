@@ -8,7 +8,7 @@ import torch
 
 from torch_aitl.benchmark_irl import main
 from torch_aitl.envs.objectworld import make_objectworld
-from torch_aitl.irl_benchmark import LayoutReward, run_benchmark
+from torch_aitl.irl_benchmark import LayoutReward, demos_to_reach, run_benchmark
 from torch_aitl.rewards import FunctionalReward, MLPReward
 
 
@@ -55,3 +55,18 @@ def test_the_command_writes_table_and_figures(tmp_path):
     table = open(os.path.join(out, "table.md")).read()
     assert "### binaryworld" in table and "conv train" in table and "| 4 |" in table
     assert os.path.getsize(os.path.join(out, "evd.png")) > 0 and os.path.getsize(os.path.join(out, "rewards.png")) > 0
+
+
+def test_demos_to_reach_is_the_first_mark_below_the_level():
+    evd = torch.tensor([[3.0, 3.0, 3.0], [1.5, 2.5, 0.9], [0.8, 2.2, 1.2]])
+    assert demos_to_reach(evd, torch.tensor([0, 5, 10]), 1.0).tolist() == [10, -1, 5]
+
+
+def test_the_teaching_command_at_a_tiny_size(tmp_path):
+    out = str(tmp_path / "teach")
+    (res,) = main(["--teaching", "--teach-size", "4", "--teach-objects", "4", "--teach-steps", "4", "--teach-runs", "2",
+                   "--teach-every", "2", "--levels", "1.0", "--out", out])
+    assert res.steps.tolist() == [0, 2, 4] and set(res.evd) == {"assistive", "agnostic", "curriculum"}
+    assert all(v.shape == (3, 2) and bool((v > -1e-9).all()) for v in res.evd.values())
+    text = open(os.path.join(out, "teaching.md")).read()
+    assert "| curriculum |" in text and "demos to EVD <= 1" in text

@@ -9,6 +9,11 @@ world and writes into ``--out``:
 * ``evd.png``: the same as curves;
 * ``rewards.png``: the true reward of seed 0's training world beside each model's fitted reward
   with the most demonstrations (matplotlib, imported only to draw).
+
+With ``--teaching`` it runs :func:`torch_aitl.irl_benchmark.teaching_curves` instead (an MLP
+learner taught on ObjectWorld by the assistive, agnostic and curriculum teachers) and writes
+``teaching.md``: per teacher, the EVD after the last demonstration and how many demonstrations
+each run needed to reach each ``--levels`` EVD.
 """
 
 from __future__ import annotations
@@ -22,9 +27,9 @@ from typing import Sequence
 
 import torch
 
-from .irl_benchmark import BenchmarkResult, run_benchmark, summarise
+from .irl_benchmark import TEACHERS, BenchmarkResult, TeachingResult, demos_to_reach, run_benchmark, summarise, teaching_curves
 
-__all__ = ["DEFAULT_MODELS", "format_table", "draw_evd", "draw_rewards", "main"]
+__all__ = ["DEFAULT_MODELS", "format_table", "format_teaching", "draw_evd", "draw_rewards", "main"]
 
 #: The models each world is benchmarked with by default (the convolutional reward suits BinaryWorld's 3 x 3 rule).
 DEFAULT_MODELS = {"objectworld": ("linear", "mlp"), "binaryworld": ("linear", "mlp", "conv")}
@@ -48,6 +53,24 @@ def format_table(results: Sequence[BenchmarkResult]) -> str:
             lines.append(f"| {n} | " + " | ".join(cells) + " |")
         lines += ["", "fit + EVD time: " + ", ".join(f"{m} {s:.1f} s" for m, s in res.seconds.items()), ""]
     return "\n".join(lines)
+
+
+def format_teaching(res: TeachingResult, levels: Sequence[float]) -> str:
+    """Markdown: per teacher, the final EVD (mean ± s.e. over runs) and, per level, the median number
+    of demonstrations the runs needed to reach it, with how many runs did within the budget."""
+    head = "| teacher | EVD at start | EVD after {} demos | ".format(int(res.steps[-1])) + " | ".join(
+        f"demos to EVD <= {lv:g} (median; runs reaching it)" for lv in levels) + " |"
+    lines = [head, "|---|---:|---:|" + "---:|" * len(levels)]
+    for name, evd in res.evd.items():
+        end_mean, end_se = summarise(evd[-1].unsqueeze(-1))
+        cells = [f"{float(evd[0].mean()):.3f}", f"{float(end_mean):.3f} ± {float(end_se):.3f}"]
+        for lv in levels:
+            need = demos_to_reach(evd, res.steps, lv)
+            ok = need[need >= 0]
+            med = "never" if not len(ok) else f"{float(ok.double().median()):.0f}"
+            cells.append(f"{med} ({len(ok)}/{len(need)})")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def draw_evd(path: str, results: Sequence[BenchmarkResult]) -> str:
@@ -113,9 +136,30 @@ def main(argv: Sequence[str] | None = None) -> list[BenchmarkResult]:
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--out", default="outputs/irl_benchmark", help="output directory")
     p.add_argument("--no-figures", action="store_true", help="write table.md only")
+    t = {k: v.default for k, v in inspect.signature(teaching_curves).parameters.items()}
+    p.add_argument("--teaching", action="store_true", help="the teaching table instead (teaching.md)")
+    p.add_argument("--teach-size", type=int, default=t["size"], help="teaching: ObjectWorld side")
+    p.add_argument("--teach-objects", type=int, default=t["num_objects"], help="teaching: objects")
+    p.add_argument("--teach-steps", type=int, default=t["steps"], help="teaching: demonstrations per run")
+    p.add_argument("--teach-runs", type=int, default=t["runs"], help="teaching: runs per teacher")
+    p.add_argument("--teach-every", type=int, default=t["every"], help="teaching: EVD measured every this many")
+    p.add_argument("--teachers", nargs="+", default=list(TEACHERS))
+    p.add_argument("--levels", type=float, nargs="+", default=[2.0, 1.0, 0.5], help="teaching: EVD levels to reach")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     os.makedirs(a.out, exist_ok=True)
+    if a.teaching:
+        try:
+            res = teaching_curves(size=a.teach_size, num_objects=a.teach_objects, teachers=a.teachers,
+                                  steps=a.teach_steps, runs=a.teach_runs, every=a.teach_every)
+        except ValueError as err:
+            print(f"error: {err}", file=sys.stderr)
+            sys.exit(2)
+        with open(os.path.join(a.out, "teaching.md"), "w") as f:
+            f.write(f"MLP learner on ObjectWorld {a.teach_size} x {a.teach_size} ({a.teach_objects} objects), "
+                    f"{a.teach_runs} runs per teacher; {res.seconds:.0f} s\n\n" + format_teaching(res, a.levels))
+        print(f"teaching: {res.seconds:.0f} s; outputs: {a.out}")
+        return [res]
     results = []
     start = time.perf_counter()
     for world in a.worlds:

@@ -37,7 +37,8 @@ from .learners import batch_fit
 from .mdp import Tensor
 from .rewards import FunctionalReward, make_reward_model
 
-__all__ = ["MODELS", "WORLDS", "LayoutReward", "BenchmarkResult", "run_benchmark", "summarise"]
+__all__ = ["MODELS", "WORLDS", "TEACHERS", "LayoutReward", "BenchmarkResult", "TeachingResult", "run_benchmark", "summarise",
+           "teaching_curves", "demos_to_reach"]
 
 #: The reward models compared, as ``reward.model`` specs (``_target_`` plus arguments).
 MODELS: dict[str, dict[str, Any]] = {
@@ -224,3 +225,75 @@ def summarise(x: Tensor) -> tuple[Tensor, Tensor]:
     K = x.shape[0]
     se = x.std(0) / K ** 0.5 if K > 1 else torch.zeros_like(x[0])
     return x.mean(0), se
+
+
+# ------------------------------------------------------------------------------ teaching
+
+
+#: The teachers compared on ObjectWorld with the MLP learner (the assistive one is the
+#: occupancy-aware :class:`~torch_aitl.teachers.NeuralAssistiveTeacher` for a neural learner).
+TEACHERS = ("assistive", "agnostic", "curriculum")
+
+
+@dataclass
+class TeachingResult:
+    """EVD of an MLP learner taught on one ObjectWorld, per teacher.
+
+    Attributes:
+        steps: ``(T',)`` the demonstration counts the EVD was measured at (0, every, 2 every, ..., steps).
+        evd: ``teacher -> (T', R)`` the EVD of each run's current reward at those counts.
+        seconds: wall-clock time of building and running all teachers (batched).
+    """
+
+    steps: Tensor
+    evd: dict[str, Tensor]
+    seconds: float = 0.0
+
+
+def teaching_curves(*, size: int = 12, num_objects: int = 12, teachers: Sequence[str] = TEACHERS, steps: int = 60,
+                    runs: int = 5, seed: int = 0, every: int = 5, overrides: Mapping[str, Any] | None = None
+                    ) -> TeachingResult:
+    """Teach an MLP reward learner on ObjectWorld with each teacher and follow its EVD.
+
+    Each teacher is the experiment ``env=objectworld reward=mlp teacher=<name>`` (the same as
+    ``python train.py``), all built by :func:`~torch_aitl.experiment.build_experiments` (sharing
+    the world and target) and run as one batched program (:func:`~torch_aitl.experiment.run_batched`).
+    Every ``every`` demonstrations, the EVD of each run's reward on the world is recorded.
+
+    Args:
+        size, num_objects: the ObjectWorld.
+        teachers: teacher options (``teacher=`` names).
+        steps: demonstrations per run; runs: runs per teacher; seed: the experiments' seed.
+        every: how often the EVD is measured.
+        overrides: more config keys for every experiment (a nested mapping, e.g. ``{"reward": {"eta": 0.5}}``).
+    """
+    from .experiment import build_experiments, run_batched
+
+    if every < 1:
+        raise ValueError(f"every: expected a positive number of steps, got {every}")
+    base = {"env": {"name": "objectworld", "size": size, "num_objects": num_objects}, "reward": {"name": "mlp"},
+            "steps": steps, "runs": runs, "seed": seed}
+    for k, v in (overrides or {}).items():
+        base[k] = {**base[k], **v} if isinstance(v, Mapping) and isinstance(base.get(k), Mapping) else v
+    t0 = time.perf_counter()
+    exps = build_experiments([{**base, "teacher": {"name": t}} for t in teachers])
+    world = exps[0].world
+    true = world.true_reward()
+    evd: dict[str, list[Tensor]] = {t: [] for t in teachers}
+
+    def follow(name, exp):
+        def callback(t, _row):
+            if t % every == 0 or t == steps:
+                evd[name].append(expected_value_difference(world.mdp, true, exp.learner.reward().detach()))
+        return callback
+
+    run_batched(exps, [follow(t, e) for t, e in zip(teachers, exps)])
+    marks = torch.tensor([t for t in range(steps + 1) if t % every == 0 or t == steps])
+    return TeachingResult(marks, {t: torch.stack(v) for t, v in evd.items()}, time.perf_counter() - t0)
+
+
+def demos_to_reach(evd: Tensor, steps: Tensor, level: float) -> Tensor:
+    """``(R,)`` per run the first demonstration count at which ``evd (T', R) <= level`` (``-1``: never)."""
+    hit = evd <= level
+    first = steps[hit.to(torch.int8).argmax(0)]
+    return torch.where(hit.any(0), first, torch.full_like(first, -1))
