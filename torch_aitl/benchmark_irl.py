@@ -98,7 +98,8 @@ def draw_evd(path: str, results: Sequence[BenchmarkResult]) -> str:
 
 
 def draw_rewards(path: str, results: Sequence[BenchmarkResult]) -> str:
-    """Seed 0's true reward and every model's fitted reward with the most demonstrations, on the grid."""
+    """Seed 0's true reward and every model's fitted reward with the most demonstrations, on the grid
+    (each map minus its median, on a colour scale symmetric about 0: red above, blue below)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -109,11 +110,15 @@ def draw_rewards(path: str, results: Sequence[BenchmarkResult]) -> str:
     for row, res in zip(axes, results):
         maps = [("true", res.true_rewards[0])] + [(f"{m} ({res.demos[-1]} demos)", r[0, -1]) for m, r in res.rewards.items()]
         for ax, (title, r) in zip(row, maps):
-            ax.imshow(r.reshape(res.grid_shape).numpy(), cmap="RdBu_r")
+            r = r - r.median()  # a constant shift changes no policy: centre each map, 0 white
+            top = float(r.abs().max()) or 1.0
+            ax.imshow(r.reshape(res.grid_shape).numpy(), cmap="RdBu_r", vmin=-top, vmax=top)
             ax.set_title(f"{res.world}: {title}", fontsize=8)
         for ax in row:
             ax.set_xticks([])
             ax.set_yticks([])
+        for ax in row[len(maps):]:
+            ax.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
