@@ -68,3 +68,19 @@ def test_bad_shapes_are_refused(world):
         expected_value_difference(world.mdp, world.true_reward(), torch.zeros(3, 15))
     with pytest.raises(ValueError, match="start"):
         expected_value_difference(world.mdp, world.true_reward(), torch.zeros(16), start=torch.ones(4))
+
+
+def test_the_teaching_metric_column():
+    from torch_aitl.experiment import build_experiment
+
+    cfg = {"env": {"name": "objectworld", "size": 4, "num_objects": 4}, "teacher": {"name": "agnostic"}, "steps": 2,
+           "runs": 2}
+    exp = build_experiment(cfg)
+    assert exp.probes.evd and "evd" in exp.columns  # env=objectworld sets metrics.evd=true
+    hist = exp.run()
+    ref = expected_value_difference(exp.world.mdp, exp.world.true_reward(), exp.learner.reward())
+    assert torch.allclose(hist.metrics["evd"][-1], ref, atol=1e-12) and len(hist.metrics["evd"]) == 3
+    car = build_experiment({"steps": 1, "runs": 1})
+    assert "evd" not in car.columns  # off by default: the car world's metrics.csv keeps its columns
+    car = build_experiment({"steps": 1, "runs": 1, "metrics": {"evd": True}})
+    assert float(car.metrics()["evd"][0]) >= -1e-12

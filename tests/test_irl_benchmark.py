@@ -65,8 +65,9 @@ def test_demos_to_reach_is_the_first_mark_below_the_level():
 def test_the_teaching_command_at_a_tiny_size(tmp_path):
     out = str(tmp_path / "teach")
     (res,) = main(["--teaching", "--teach-size", "4", "--teach-objects", "4", "--teach-steps", "4", "--teach-runs", "2",
-                   "--teach-every", "2", "--levels", "1.0", "--out", out])
-    assert res.steps.tolist() == [0, 2, 4] and set(res.evd) == {"assistive", "agnostic", "curriculum"}
-    assert all(v.shape == (3, 2) and bool((v > -1e-9).all()) for v in res.evd.values())
+                   "--levels", "1.0", "--out", out])
+    assert res.steps.tolist() == [0, 1, 2, 3, 4] and set(res.evd) == {"assistive", "agnostic", "curriculum"}
+    assert all(v.shape == (5, 2) and bool((v > -1e-9).all()) for v in res.evd.values())
+    assert torch.equal(res.evd["agnostic"][0], res.evd["curriculum"][0])  # the same initial reward
     text = open(os.path.join(out, "teaching.md")).read()
     assert "| curriculum |" in text and "demos to EVD <= 1" in text

@@ -147,7 +147,6 @@ def main(argv: Sequence[str] | None = None) -> list[BenchmarkResult]:
     p.add_argument("--teach-objects", type=int, default=t["num_objects"], help="teaching: objects")
     p.add_argument("--teach-steps", type=int, default=t["steps"], help="teaching: demonstrations per run")
     p.add_argument("--teach-runs", type=int, default=t["runs"], help="teaching: runs per teacher")
-    p.add_argument("--teach-every", type=int, default=t["every"], help="teaching: EVD measured every this many")
     p.add_argument("--teachers", nargs="+", default=list(TEACHERS))
     p.add_argument("--levels", type=float, nargs="+", default=[2.0, 1.0, 0.5], help="teaching: EVD levels to reach")
     a = p.parse_args(argv)
@@ -156,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> list[BenchmarkResult]:
     if a.teaching:
         try:
             res = teaching_curves(size=a.teach_size, num_objects=a.teach_objects, teachers=a.teachers,
-                                  steps=a.teach_steps, runs=a.teach_runs, every=a.teach_every)
+                                  steps=a.teach_steps, runs=a.teach_runs)
         except ValueError as err:
             print(f"error: {err}", file=sys.stderr)
             sys.exit(2)

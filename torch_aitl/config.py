@@ -525,6 +525,8 @@ class MetricsConfig:
 
     mu_tasks: list | None = opt(None, optional(integer_list), "tasks k of mu_dist_T{k}")
     feature_gaps: dict | None = opt(None, optional(task_map), "feature name -> task of mu_gap_{name}")
+    evd: bool = opt(False, boolean, "the column evd: expected value difference of the learner's reward "
+                    "(docs/irl-benchmarks.md)")
 
 
 @dataclass

@@ -21,6 +21,7 @@ from .demonstrations import demo_occupancies
 from .envs import make_world
 from .envs.base import World
 from .evaluation import policy_value
+from .evd import expected_value_difference
 from .learners import Learner, NeuralMCEIRL, SequentialMCEIRL, batch_groups, pretrain_linear, pretrain_neural, refresh_together
 from .mdp import Tensor
 from .rewards import FunctionalReward, make_reward_model
@@ -29,7 +30,7 @@ from .teachers import RunStreams, Teacher, TeachingContext, make_teacher
 
 __all__ = ["Experiment", "History", "Probes", "run_batched", "build_world", "build_experiment", "build_experiments", "init_starts"]
 
-METRICS = ("lambda_dist", "reward_dist", "reward_dist_id", "value_gap")
+METRICS = ("lambda_dist", "reward_dist", "reward_dist_id", "value_gap", "evd")
 
 
 @dataclass
@@ -38,18 +39,22 @@ class Probes:
 
     ``mu_tasks``: tasks ``k`` for ``mu_dist_T{k} = ||mu^{pi_t, s_k} - mu^{pi*, s_k}||``;
     ``feature_gaps``: feature name -> task for ``mu_gap_{name} = |mu^{pi_t,s_k}[f] - mu^{pi*,s_k}[f]|``
-    (a task's value: the mean over its start states).
+    (a task's value: the mean over its start states);
+    ``evd``: whether to add ``evd``, the expected value difference of the learner's reward
+    (:func:`~torch_aitl.evd.expected_value_difference`: the true value of the expert's optimal
+    policy minus that of the policy optimal for the learner's reward, from ``P0``).
     """
 
     mu_tasks: tuple[int, ...] = ()
     feature_gaps: Mapping[str, int] = field(default_factory=dict)
+    evd: bool = False
 
     @classmethod
     def for_world(cls, metrics: MetricsConfig, world: World) -> "Probes":
         """The config's probes, or the world's defaults where the config leaves them null."""
         mu, gaps = world.default_probes()
         return cls(tuple(metrics.mu_tasks if metrics.mu_tasks is not None else mu),
-                   dict(metrics.feature_gaps if metrics.feature_gaps is not None else gaps))
+                   dict(metrics.feature_gaps if metrics.feature_gaps is not None else gaps), bool(metrics.evd))
 
 
 @dataclass
@@ -130,7 +135,12 @@ class Experiment:
         return self._with_target_metrics(dict(zip(names, table.unbind(-1))))
 
     def _with_target_metrics(self, out: dict[str, Tensor]) -> dict[str, Tensor]:
-        out.update(self.target.metrics(self.learner.reward()))
+        reward = self.learner.reward()
+        out.update(self.target.metrics(reward))
+        if self.probes.evd:
+            tgt = self.target
+            out["evd"] = expected_value_difference(self.world.mdp, tgt.true_reward, reward.detach(),
+                                                   state_action=tgt.true_reward.dim() == 2)
         return out
 
     def _metric_table(self, lam: Tensor, st) -> tuple[list[str], Tensor]:

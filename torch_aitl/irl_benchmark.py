@@ -240,8 +240,8 @@ class TeachingResult:
     """EVD of an MLP learner taught on one ObjectWorld, per teacher.
 
     Attributes:
-        steps: ``(T',)`` the demonstration counts the EVD was measured at (0, every, 2 every, ..., steps).
-        evd: ``teacher -> (T', R)`` the EVD of each run's current reward at those counts.
+        steps: ``(T + 1,)`` the demonstration counts ``0..T``.
+        evd: ``teacher -> (T + 1, R)`` the ``evd`` column of each run (its current reward's EVD).
         seconds: wall-clock time of building and running all teachers (batched).
     """
 
@@ -250,50 +250,36 @@ class TeachingResult:
     seconds: float = 0.0
 
 
-def teaching_curves(*, size: int = 12, num_objects: int = 12, teachers: Sequence[str] = TEACHERS, steps: int = 60,
-                    runs: int = 5, seed: int = 0, every: int = 5, overrides: Mapping[str, Any] | None = None
-                    ) -> TeachingResult:
+def teaching_curves(*, size: int = 10, num_objects: int = 10, teachers: Sequence[str] = TEACHERS, steps: int = 60,
+                    runs: int = 5, seed: int = 0, overrides: Mapping[str, Any] | None = None) -> TeachingResult:
     """Teach an MLP reward learner on ObjectWorld with each teacher and follow its EVD.
 
     Each teacher is the experiment ``env=objectworld reward=mlp teacher=<name>`` (the same as
-    ``python train.py``), all built by :func:`~torch_aitl.experiment.build_experiments` (sharing
-    the world and target) and run as one batched program (:func:`~torch_aitl.experiment.run_batched`).
-    Every ``every`` demonstrations, the EVD of each run's reward on the world is recorded.
+    ``python train.py``, whose ``metrics.csv`` has the same ``evd`` column), all built by
+    :func:`~torch_aitl.experiment.build_experiments` (sharing the world and target) and run as
+    one batched program (:func:`~torch_aitl.experiment.run_batched`).
 
     Args:
         size, num_objects: the ObjectWorld.
         teachers: teacher options (``teacher=`` names).
         steps: demonstrations per run; runs: runs per teacher; seed: the experiments' seed.
-        every: how often the EVD is measured.
         overrides: more config keys for every experiment (a nested mapping, e.g. ``{"reward": {"eta": 0.5}}``).
     """
     from .experiment import build_experiments, run_batched
 
-    if every < 1:
-        raise ValueError(f"every: expected a positive number of steps, got {every}")
     base = {"env": {"name": "objectworld", "size": size, "num_objects": num_objects}, "reward": {"name": "mlp"},
-            "steps": steps, "runs": runs, "seed": seed}
+            "steps": steps, "runs": runs, "seed": seed, "metrics": {"evd": True}}
     for k, v in (overrides or {}).items():
         base[k] = {**base[k], **v} if isinstance(v, Mapping) and isinstance(base.get(k), Mapping) else v
     t0 = time.perf_counter()
     exps = build_experiments([{**base, "teacher": {"name": t}} for t in teachers])
-    world = exps[0].world
-    true = world.true_reward()
-    evd: dict[str, list[Tensor]] = {t: [] for t in teachers}
-
-    def follow(name, exp):
-        def callback(t, _row):
-            if t % every == 0 or t == steps:
-                evd[name].append(expected_value_difference(world.mdp, true, exp.learner.reward().detach()))
-        return callback
-
-    run_batched(exps, [follow(t, e) for t, e in zip(teachers, exps)])
-    marks = torch.tensor([t for t in range(steps + 1) if t % every == 0 or t == steps])
-    return TeachingResult(marks, {t: torch.stack(v) for t, v in evd.items()}, time.perf_counter() - t0)
+    hists = run_batched(exps)
+    return TeachingResult(torch.arange(steps + 1), {t: torch.stack(h.metrics["evd"]) for t, h in zip(teachers, hists)},
+                          time.perf_counter() - t0)
 
 
 def demos_to_reach(evd: Tensor, steps: Tensor, level: float) -> Tensor:
-    """``(R,)`` per run the first demonstration count at which ``evd (T', R) <= level`` (``-1``: never)."""
+    """``(R,)`` per run the first of ``steps (T',)`` at which ``evd (T', R) <= level`` (``-1``: never)."""
     hit = evd <= level
     first = steps[hit.to(torch.int8).argmax(0)]
     return torch.where(hit.any(0), first, torch.full_like(first, -1))

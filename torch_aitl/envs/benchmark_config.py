@@ -4,7 +4,8 @@ Registered with :func:`torch_aitl.config.register_env` when :mod:`torch_aitl.con
 (docs/irl-benchmarks.md). ``env.layout_seed`` draws the layout (objects, or cell colours),
 separately from the run seed that draws demonstrations, so transfer worlds are the same config
 with another ``layout_seed``. Selecting either sets ``init_tasks=[]`` (no initial skills: the
-car world's tasks 0-3 mean nothing here) and ``learner.radius=1000`` (:data:`BENCHMARK_IMPLIED`).
+car world's tasks 0-3 mean nothing here), ``learner.radius=1000`` and ``metrics.evd=true`` (the
+teaching runs log the benchmark's metric; :data:`BENCHMARK_IMPLIED`).
 """
 
 from __future__ import annotations
@@ -97,7 +98,7 @@ class BinaryWorldEnvConfig(EnvConfig):
 
 
 #: What selecting ``env=objectworld`` or ``env=binaryworld`` sets elsewhere (a command-line value still wins).
-BENCHMARK_IMPLIED = {"init_tasks": [], "learner": {"radius": 1000.0}}
+BENCHMARK_IMPLIED = {"init_tasks": [], "learner": {"radius": 1000.0}, "metrics": {"evd": True}}
 
 for _schema in (ObjectWorldEnvConfig, BinaryWorldEnvConfig):
     IMPLIED[("env", _schema().name)] = BENCHMARK_IMPLIED
