@@ -71,3 +71,45 @@ def test_the_teaching_command_at_a_tiny_size(tmp_path):
     assert torch.equal(res.evd["agnostic"][0], res.evd["curriculum"][0])  # the same initial reward
     text = open(os.path.join(out, "teaching.md")).read()
     assert "| curriculum |" in text and "demos to EVD <= 1" in text
+
+
+def test_fit_evd_reads_the_reward_on_each_world():
+    from torch_aitl.envs.binaryworld import make_binaryworld
+    from torch_aitl.evd import expected_value_difference
+    from torch_aitl.irl_benchmark import fit_evd
+
+    w = make_binaryworld(5, layout_seed=3)
+    params = torch.linspace(-1, 1, 9)
+    out = fit_evd(w, params, transfer_worlds=2)
+    assert out["train"] == pytest.approx(float(expected_value_difference(w.mdp, w.true_reward(), w.mdp.features @ params)))
+    t1 = w.redraw(1000 + 3 * 2 + 1)
+    assert out["transfer"][1] == pytest.approx(float(expected_value_difference(t1.mdp, t1.true_reward(), t1.mdp.features @ params)))
+    fn = FunctionalReward(MLPReward(9).double(), w.mdp)
+    out = fit_evd(w, fn.theta0, model="mlp", seed=0)
+    assert out["train"] == pytest.approx(float(expected_value_difference(w.mdp, w.true_reward(), fn(fn.theta0))))
+    with pytest.raises(ValueError, match="transfer_worlds"):
+        fit_evd(object(), params, transfer_worlds=1)
+
+
+def test_fit_command_reports_evd_on_transfer_worlds(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from torch_aitl.demonstrations import sample_trajectories, save_demonstrations
+    from torch_aitl.evd import optimal_policy
+
+    w = make_objectworld(6, num_objects=5)
+    demos = sample_trajectories(w.mdp, optimal_policy(w.mdp, w.true_reward()), torch.arange(36), horizon=10,
+                                generator=torch.Generator().manual_seed(0))
+    save_demonstrations(tmp_path / "D.npz", demos)
+    out = tmp_path / "out"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run([sys.executable, "-m", "torch_aitl.app.fit", "env=objectworld", "env.size=6", "env.num_objects=5",
+                          f"demos={tmp_path / 'D.npz'}", "eval.transfer_worlds=2", "logging.progress=false",
+                          "logging.tensorboard=false", "logging.figures=false", f"hydra.run.dir={out}"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=600, env={"PYTHONPATH": root, "PATH": "/usr/bin:/bin"})
+    assert res.returncode == 0, res.stderr
+    evd = json.loads((out / "summary.json").read_text())["evd"]
+    assert len(evd["transfer"]) == 2 and evd["train"] >= -1e-9
+    assert "on 2 transfer worlds" in res.stdout.splitlines()[-2]

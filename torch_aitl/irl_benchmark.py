@@ -38,7 +38,7 @@ from .mdp import Tensor
 from .rewards import FunctionalReward, make_reward_model
 
 __all__ = ["MODELS", "WORLDS", "TEACHERS", "LayoutReward", "BenchmarkResult", "TeachingResult", "run_benchmark", "summarise",
-           "teaching_curves", "demos_to_reach"]
+           "teaching_curves", "demos_to_reach", "fit_evd"]
 
 #: The reward models compared, as ``reward.model`` specs (``_target_`` plus arguments).
 MODELS: dict[str, dict[str, Any]] = {
@@ -283,3 +283,47 @@ def demos_to_reach(evd: Tensor, steps: Tensor, level: float) -> Tensor:
     hit = evd <= level
     first = steps[hit.to(torch.int8).argmax(0)]
     return torch.where(hit.any(0), first, torch.full_like(first, -1))
+
+
+# ------------------------------------------------------------------------------ a fit's EVD
+
+
+def fit_evd(world: Any, params: Tensor, *, model: Any = "linear", seed: int = 0, transfer_worlds: int = 0
+            ) -> dict[str, Any]:
+    """EVD of a fitted state reward on its world and on ``transfer_worlds`` fresh layouts of it.
+
+    Args:
+        world: the world the reward was fitted on (its ``true_reward()`` known); for transfer
+            worlds a world with ``redraw(layout_seed)`` (ObjectWorld, BinaryWorld): transfer
+            world ``j`` has ``layout_seed = 1000 + world.layout_seed * transfer_worlds + j``.
+        params: ``(P,)`` the fitted parameters (:attr:`torch_aitl.fit.FitResult.params`).
+        model: ``"linear"`` (``r = phi @ params``), or the reward module's spec as given to the fit.
+        seed: the module's ``init_seed`` (its architecture is rebuilt; the weights are ``params``).
+        transfer_worlds: how many transfer worlds.
+
+    Returns:
+        ``{"train": float, "transfer": [float] * K, "transfer_mean": float, "transfer_se": float}``
+        (the last three only with ``transfer_worlds > 0``).
+
+    Raises:
+        ValueError: transfer worlds asked of a world without layouts to redraw.
+    """
+    if transfer_worlds and not hasattr(world, "redraw"):
+        raise ValueError(f"eval.transfer_worlds: {type(world).__name__} has no layouts to redraw (transfer worlds are "
+                         "fresh layouts of env=objectworld or env=binaryworld); expected 0")
+
+    def reward_on(w) -> Tensor:
+        if isinstance(model, str) and model == "linear":
+            return w.mdp.features_masked @ params
+        spec = {"_target_": "torch_aitl.rewards.MLPReward"} if isinstance(model, str) and model == "mlp" else model
+        module = make_reward_model(spec, w.mdp.num_features, seed=seed, dtype=w.mdp.dtype, device=w.mdp.device)
+        return FunctionalReward(module, w.mdp)(params)
+
+    with torch.no_grad():
+        out: dict[str, Any] = {"train": float(expected_value_difference(world.mdp, world.true_reward(), reward_on(world)))}
+        if transfer_worlds:
+            others = [world.redraw(1000 + world.layout_seed * transfer_worlds + j) for j in range(transfer_worlds)]
+            ev = torch.stack([expected_value_difference(t.mdp, t.true_reward(), reward_on(t)) for t in others])
+            mean, se = summarise(ev)
+            out.update(transfer=ev.tolist(), transfer_mean=float(mean), transfer_se=float(se))
+    return out

@@ -25,6 +25,7 @@ from ..config import (
 )
 from ..envs.tabular_config import NpzEnvConfig, required
 from ..fit import HISTORY_COLUMNS, FitOptions, FitResult, fit_reward
+from ..irl_benchmark import fit_evd
 from ..mdp import Tensor
 from .config import register
 
@@ -41,6 +42,11 @@ class FitLoggingConfig:
 
 
 @dataclass
+class FitEvalConfig:
+    transfer_worlds: int = opt(0, integer(0), "EVD also on this many fresh layouts (env=objectworld / binaryworld)")
+
+
+@dataclass
 class FitAppConfig:
     """``aitl-fit``: the world (group ``env``), the reward (group ``reward``: ``linear``,
     or ``mlp`` / ``custom``, whose ``model`` and ``init_seed`` are used), the demonstrations, the fit."""
@@ -51,6 +57,7 @@ class FitAppConfig:
                      "states (N, H+1), actions (N, H), lengths (N,) (mandatory)")
     fit: FitOptions = field(default_factory=FitOptions)
     logging: FitLoggingConfig = field(default_factory=FitLoggingConfig)
+    eval: FitEvalConfig = field(default_factory=FitEvalConfig)
     device: str = opt("cpu", string, "cpu | cuda[:N]")
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "torch intra-op threads")
@@ -62,14 +69,15 @@ class FitAppConfig:
 
 
 def write_fit_outputs(out_dir: str | os.PathLike, result: FitResult, world: Any = None, *,
-                      tensorboard: bool = True, figure: bool = True) -> dict[str, str]:
+                      tensorboard: bool = True, figure: bool = True, evd: dict | None = None) -> dict[str, str]:
     """Write a fit's files into ``out_dir`` (created if needed); returns ``{kind: path}`` of what was written.
 
     * ``reward.npz``: ``reward`` ``(S,)`` or ``(S, A)`` always, ``weights`` ``(d,)`` for a linear
       reward, ``policy`` ``(S, A)``;
     * ``metrics.csv``: ``iteration, objective, log_likelihood, mu_gap, grad_norm``, one row per iteration;
     * ``summary.json``: the settings, the final row, convergence, sizes and (with a ``world``
-      whose feature names match the weights) the weights by feature name;
+      whose feature names match the weights) the weights by feature name; with ``evd``
+      (:func:`torch_aitl.irl_benchmark.fit_evd`), the expected value difference;
     * ``tensorboard/``: the same scalars (skipped when ``tensorboard`` is False or not installed);
     * ``fit.png``: the learned reward (``max_a r(s, a)`` for a state-action reward) over the
       grid with the greedy action of every non-terminal cell, when ``world.grid_shape`` is set
@@ -104,6 +112,8 @@ def write_fit_outputs(out_dir: str | os.PathLike, result: FitResult, world: Any 
         names = getattr(world, "feature_names", None)
         if result.weights is not None and names is not None and len(names) == result.weights.numel():
             summary["weights"] = dict(zip(names, result.weights.tolist()))
+    if evd is not None:
+        summary["evd"] = evd
     if mdp is not None:
         summary.update(states=mdp.num_states, actions=mdp.num_actions, features=mdp.num_features, gamma=mdp.gamma)
     path = os.path.join(out_dir, "summary.json")
@@ -253,8 +263,22 @@ def run_fit(c: FitAppConfig, out_dir: str) -> tuple[FitResult, dict[str, str]]:
     finally:
         if bar is not None:
             bar.close()
-    written = write_fit_outputs(out_dir, result, world, tensorboard=c.logging.tensorboard, figure=c.logging.figures)
+    evd = None
+    if not result.state_action and _knows_reward(world):
+        evd = fit_evd(world, result.params, model=reward, seed=seed, transfer_worlds=c.eval.transfer_worlds)
+    elif c.eval.transfer_worlds:
+        raise ValueError("eval.transfer_worlds: needs a world whose true reward is known and a state reward; expected 0")
+    written = write_fit_outputs(out_dir, result, world, tensorboard=c.logging.tensorboard, figure=c.logging.figures,
+                                evd=evd)
     return result, written
+
+
+def _knows_reward(world: Any) -> bool:
+    """Whether ``world.true_reward()`` is a state reward (an ``.npz`` may carry none)."""
+    try:
+        return world.true_reward().dim() == 1
+    except ValueError:
+        return False
 
 
 def main() -> None:
@@ -285,6 +309,11 @@ def main() -> None:
         f = result.final
         print(f"fit {status} after {result.iterations} iterations: log-likelihood {f['log_likelihood']:.6g}, "
               f"||mu^D - mu^pi|| {f['mu_gap']:.3g}, grad norm {f['grad_norm']:.3g}")
+        evd = json.load(open(os.path.join(out_dir, "summary.json"))).get("evd")
+        if evd is not None:
+            print(f"EVD {evd['train']:.4g} on the training world" + (
+                f", {evd['transfer_mean']:.4g} ± {evd['transfer_se']:.2g} on {len(evd['transfer'])} transfer worlds"
+                if "transfer" in evd else ""))
         print(f"outputs: {out_dir}")
 
     app()
