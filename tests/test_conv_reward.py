@@ -58,3 +58,13 @@ def test_bad_arguments(kwargs, match):
 def test_wrong_number_of_cells():
     with pytest.raises(ValueError, match="3 x 3"):
         ConvReward(2, (3, 3))(torch.zeros(8, 2))
+
+
+def test_inputs_select_the_channels():
+    torch.manual_seed(2)
+    phi = torch.randn(9, 3)
+    m = ConvReward(3, (3, 3), channels=[2], inputs=[1]).double()
+    assert m.net[0].in_channels == 1
+    assert torch.allclose(m(phi), loop_conv_reward(m, phi[:, [1]], 3, 3), atol=1e-12)
+    with pytest.raises(ValueError, match="inputs"):
+        ConvReward(3, (3, 3), inputs=[3])

@@ -32,7 +32,7 @@ from .irl_benchmark import TEACHERS, BenchmarkResult, TeachingResult, demos_to_r
 __all__ = ["DEFAULT_MODELS", "format_table", "format_teaching", "draw_evd", "draw_rewards", "main"]
 
 #: The models each world is benchmarked with by default (the convolutional reward suits BinaryWorld's 3 x 3 rule).
-DEFAULT_MODELS = {"objectworld": ("linear", "mlp"), "binaryworld": ("linear", "mlp", "conv")}
+DEFAULT_MODELS = {"objectworld": ("linear", "mlp"), "binaryworld": ("linear", "mlp", "conv", "conv_cell")}
 
 
 def format_table(results: Sequence[BenchmarkResult]) -> str:
@@ -70,6 +70,8 @@ def format_teaching(res: TeachingResult, levels: Sequence[float]) -> str:
             med = "never" if not len(ok) else f"{float(ok.double().median()):.0f}"
             cells.append(f"{med} ({len(ok)}/{len(need)})")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if res.target_evd is not None:
+        lines += ["", f"EVD of the teaching target R_theta* (the batch fit to the expert): {res.target_evd:.3f}"]
     return "\n".join(lines) + "\n"
 
 

@@ -45,6 +45,9 @@ MODELS: dict[str, dict[str, Any]] = {
     "linear": {"_target_": "torch_aitl.rewards.LinearReward"},
     "mlp": {"_target_": "torch_aitl.rewards.MLPReward", "hidden": [32, 32], "activation": "tanh"},
     "conv": {"_target_": "torch_aitl.rewards.ConvReward", "channels": [16], "kernel": 3, "activation": "tanh"},
+    # BinaryWorld's feature 4 is the cell's own colour: a 3 x 3 kernel over it sees exactly the rule's window.
+    "conv_cell": {"_target_": "torch_aitl.rewards.ConvReward", "channels": [16], "kernel": 3, "activation": "tanh",
+                  "inputs": [4]},
 }
 #: The worlds and their builders' paths.
 WORLDS = {"objectworld": "torch_aitl.envs.objectworld.make_objectworld",
@@ -242,11 +245,14 @@ class TeachingResult:
     Attributes:
         steps: ``(T + 1,)`` the demonstration counts ``0..T``.
         evd: ``teacher -> (T + 1, R)`` the ``evd`` column of each run (its current reward's EVD).
+        target_evd: the EVD of the teaching target ``R_{theta*}`` (the batch fit to the expert the
+            assistive teacher steers towards), ``None`` for a target without a reward.
         seconds: wall-clock time of building and running all teachers (batched).
     """
 
     steps: Tensor
     evd: dict[str, Tensor]
+    target_evd: float | None = None
     seconds: float = 0.0
 
 
@@ -274,8 +280,11 @@ def teaching_curves(*, size: int = 10, num_objects: int = 10, teachers: Sequence
     t0 = time.perf_counter()
     exps = build_experiments([{**base, "teacher": {"name": t}} for t in teachers])
     hists = run_batched(exps)
+    star = getattr(exps[0].target, "reward_star", None)
+    world = exps[0].world
+    target_evd = None if star is None else float(expected_value_difference(world.mdp, world.true_reward(), star))
     return TeachingResult(torch.arange(steps + 1), {t: torch.stack(h.metrics["evd"]) for t, h in zip(teachers, hists)},
-                          time.perf_counter() - t0)
+                          target_evd, time.perf_counter() - t0)
 
 
 def demos_to_reach(evd: Tensor, steps: Tensor, level: float) -> Tensor:

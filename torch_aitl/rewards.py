@@ -256,13 +256,20 @@ class ConvReward(nn.Module):
         channels: widths of the hidden convolutions.
         kernel: odd filter size of the hidden convolutions.
         activation: one of :data:`ACTIVATIONS`.
+        inputs: the feature columns read as input channels (default: all ``d``), e.g. ``[4]``,
+            BinaryWorld's own colour of each cell, which a ``3 x 3`` kernel turns into exactly
+            the neighbourhood its rule counts.
     """
 
     def __init__(self, num_features: int, grid_shape: Sequence[int], channels: Sequence[int] = (16,), kernel: int = 3,
-                 activation: str = "tanh") -> None:
+                 activation: str = "tanh", inputs: Sequence[int] | None = None) -> None:
         super().__init__()
         if num_features < 1:
             raise ValueError(f"num_features: expected >= 1, got {num_features}")
+        cols = list(range(num_features)) if inputs is None else [int(k) for k in inputs]
+        if not cols or any(not 0 <= k < num_features for k in cols):
+            raise ValueError(f"reward.model.inputs: expected feature columns in 0..{num_features - 1}, got {inputs}")
+        self.register_buffer("inputs", torch.tensor(cols), persistent=False)
         shape = tuple(int(x) for x in grid_shape)
         if len(shape) != 2 or min(shape) < 1:
             raise ValueError(f"reward.model.grid_shape: expected (rows, cols), got {list(grid_shape)}")
@@ -275,7 +282,7 @@ class ConvReward(nn.Module):
             raise ValueError(f"reward.model.channels: expected positive widths, got {list(channels)}")
         self.grid_shape = shape
         layers: list[nn.Module] = []
-        prev = num_features
+        prev = len(cols)
         for c in widths:
             layers += [nn.Conv2d(prev, c, kernel, padding=kernel // 2), ACTIVATIONS[activation]()]
             prev = c
@@ -287,5 +294,5 @@ class ConvReward(nn.Module):
         if features.shape[-2] != rows * cols:
             raise ValueError(f"ConvReward: expected features of the {rows} x {cols} grid's {rows * cols} cells, "
                              f"got {tuple(features.shape)}")
-        x = features.transpose(-1, -2).reshape(1, -1, rows, cols)  # (1, d, rows, cols)
+        x = features[:, self.inputs].transpose(-1, -2).reshape(1, -1, rows, cols)  # (1, channels in, rows, cols)
         return self.net(x).reshape(rows * cols)
