@@ -1,4 +1,4 @@
-"""The IRL benchmark (torch_aitl.irl_benchmark, python -m torch_aitl.benchmark_irl): per-run features
+"""The IRL benchmark (torch_aitl.irl_benchmark, python -m torch_aitl.app.benchmark_irl): per-run features
 against one FunctionalReward per world, the protocol's invariants, and the command at a tiny size."""
 
 import os
@@ -6,7 +6,7 @@ import os
 import pytest
 import torch
 
-from torch_aitl.benchmark_irl import main
+from torch_aitl.app.benchmark_irl import main
 from torch_aitl.envs.objectworld import make_objectworld
 from torch_aitl.irl_benchmark import LayoutReward, demos_to_reach, run_benchmark
 from torch_aitl.rewards import FunctionalReward, MLPReward

@@ -1,4 +1,4 @@
-"""``python -m torch_aitl.benchmark_irl``: EVD against the number of demonstrations on ObjectWorld and
+"""``python -m torch_aitl.app.benchmark_irl``: EVD against the number of demonstrations on ObjectWorld and
 BinaryWorld, linear MCE-IRL against neural rewards (docs/irl-benchmarks.md).
 
 The computation is :func:`torch_aitl.irl_benchmark.run_benchmark`; this command runs it for each
@@ -27,7 +27,7 @@ from typing import Sequence
 
 import torch
 
-from .irl_benchmark import TEACHERS, BenchmarkResult, TeachingResult, demos_to_reach, run_benchmark, summarise, teaching_curves
+from ..irl_benchmark import TEACHERS, BenchmarkResult, TeachingResult, demos_to_reach, run_benchmark, summarise, teaching_curves
 
 __all__ = ["DEFAULT_MODELS", "format_table", "format_teaching", "draw_evd", "draw_rewards", "main"]
 
@@ -130,7 +130,7 @@ def draw_rewards(path: str, results: Sequence[BenchmarkResult]) -> str:
 def main(argv: Sequence[str] | None = None) -> list[BenchmarkResult]:
     """Parse the command line, run the benchmark, write the outputs; returns the results."""
     d = {k: v.default for k, v in inspect.signature(run_benchmark).parameters.items()}
-    p = argparse.ArgumentParser(prog="python -m torch_aitl.benchmark_irl", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m torch_aitl.app.benchmark_irl", description=__doc__.split("\n\n")[0])
     p.add_argument("--worlds", nargs="+", default=list(DEFAULT_MODELS), choices=list(DEFAULT_MODELS))
     p.add_argument("--models", nargs="+", default=None, help="reward models for every world (default: per world)")
     p.add_argument("--size", type=int, default=d["size"], help="grid side")
