@@ -73,13 +73,16 @@ def test_bad_shapes_are_refused(world):
 def test_the_teaching_metric_column():
     from torch_aitl.experiment import build_experiment
 
-    cfg = {"env": {"name": "objectworld", "size": 4, "num_objects": 4}, "teacher": {"name": "agnostic"}, "steps": 2,
+    cfg = {"env": {"name": "objectworld", "size": 5, "num_objects": 7}, "teacher": {"name": "agnostic"}, "steps": 2,
            "runs": 2}
     exp = build_experiment(cfg)
+    r = exp.world.true_reward()
+    assert bool((r > 0).any()) and bool((r < 0).any())  # a world where EVD can be positive
     assert exp.probes.evd and "evd" in exp.columns  # env=objectworld sets metrics.evd=true
     hist = exp.run()
     ref = expected_value_difference(exp.world.mdp, exp.world.true_reward(), exp.learner.reward())
     assert torch.allclose(hist.metrics["evd"][-1], ref, atol=1e-12) and len(hist.metrics["evd"]) == 3
+    assert bool((hist.metrics["evd"][0] > 0.1).all())  # lambda_1 = 0: every action ties, far from optimal
     car = build_experiment({"steps": 1, "runs": 1})
     assert "evd" not in car.columns  # off by default: the car world's metrics.csv keeps its columns
     car = build_experiment({"steps": 1, "runs": 1, "metrics": {"evd": True}})

@@ -30,13 +30,15 @@ def test_layout_reward_is_each_worlds_functional_reward():
 
 def test_a_tiny_benchmark_is_deterministic_and_nonnegative():
     kw = dict(size=5, seeds=range(2), demos=(2, 6), models=("linear", "mlp", "conv"), horizon=8, iters=3,
-              world_options={"num_objects": 4})
+              world_options={"num_objects": 7})
     a, b = run_benchmark("objectworld", **kw), run_benchmark("objectworld", **kw)
+    assert bool((a.true_rewards > 0).any()) and bool((a.true_rewards < 0).any())
     for m in ("linear", "mlp", "conv"):
         assert a.train[m].shape == (2, 2) == a.transfer[m].shape
         assert torch.equal(a.train[m], b.train[m]) and torch.equal(a.transfer[m], b.transfer[m])
         assert bool((a.train[m] > -1e-9).all()) and bool((a.transfer[m] > -1e-9).all())
         assert a.rewards[m].shape == (2, 2, 25)
+    assert float(a.train["linear"].max()) > 0.01  # three Adam steps do not make an optimal reward
 
 
 def test_bad_arguments_are_refused():
@@ -64,11 +66,12 @@ def test_demos_to_reach_is_the_first_mark_below_the_level():
 
 def test_the_teaching_command_at_a_tiny_size(tmp_path):
     out = str(tmp_path / "teach")
-    (res,) = main(["--teaching", "--teach-size", "4", "--teach-objects", "4", "--teach-steps", "4", "--teach-runs", "2",
+    (res,) = main(["--teaching", "--teach-size", "4", "--teach-objects", "3", "--teach-steps", "4", "--teach-runs", "2",
                    "--levels", "1.0", "--out", out])
     assert res.steps.tolist() == [0, 1, 2, 3, 4] and set(res.evd) == {"assistive", "agnostic", "curriculum"}
     assert all(v.shape == (5, 2) and bool((v > -1e-9).all()) for v in res.evd.values())
     assert torch.equal(res.evd["agnostic"][0], res.evd["curriculum"][0])  # the same initial reward
+    assert bool((res.evd["agnostic"][0] > 0.1).all())  # a world with rewards of both signs: EVD starts positive
     text = open(os.path.join(out, "teaching.md")).read()
     assert "| curriculum |" in text and "demos to EVD <= 1" in text
 
@@ -99,13 +102,13 @@ def test_fit_command_reports_evd_on_transfer_worlds(tmp_path):
     from torch_aitl.demonstrations import sample_trajectories, save_demonstrations
     from torch_aitl.evd import optimal_policy
 
-    w = make_objectworld(6, num_objects=5)
+    w = make_objectworld(6, num_objects=7)
     demos = sample_trajectories(w.mdp, optimal_policy(w.mdp, w.true_reward()), torch.arange(36), horizon=10,
                                 generator=torch.Generator().manual_seed(0))
     save_demonstrations(tmp_path / "D.npz", demos)
     out = tmp_path / "out"
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    res = subprocess.run([sys.executable, "-m", "torch_aitl.app.fit", "env=objectworld", "env.size=6", "env.num_objects=5",
+    res = subprocess.run([sys.executable, "-m", "torch_aitl.app.fit", "env=objectworld", "env.size=6", "env.num_objects=7",
                           f"demos={tmp_path / 'D.npz'}", "eval.transfer_worlds=2", "logging.progress=false",
                           "logging.tensorboard=false", "logging.figures=false", f"hydra.run.dir={out}"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=600, env={"PYTHONPATH": root, "PATH": "/usr/bin:/bin"})
