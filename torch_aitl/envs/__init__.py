@@ -19,7 +19,7 @@ from .gridworld import Gridworld, make_gridworld
 from .tabular import TabularWorld
 from .variants import Interaction, NonlinearCarWorld, make_nonlinear_car_world
 
-from . import tabular_config  # noqa: E402,F401,I001  (registers env=npz and env=gym with torch_aitl.config)
+from . import benchmark_config, tabular_config  # noqa: E402,F401,I001  (register env=objectworld/binaryworld, env=npz/gym)
 
 __all__ = [
     "ACTIONS", "CELL_TYPES", "DEFAULT_LANES", "FEATURE_NAMES", "TABLE1_WEIGHTS",
