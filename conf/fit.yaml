@@ -1,9 +1,10 @@
-# aitl-fit env=npz env.path=M.npz demos=D.npz  (docs/own-mdp-cli.md)
+# aitl-fit env=npz env.path=M.npz demos=D.npz  (docs/own-mdp-cli.md, docs/coming-from-imitation.md)
 # Batch MCE-IRL: fit a reward to demonstrations. This file only selects options; every key, default
 # and allowed value is a dataclass field (torch_aitl/fit.py: FitAppConfig, FitOptions; the env and
 # reward groups of torch_aitl/config.py):
-#   env: npz | gym | car | car_nonlinear      reward: linear | mlp | custom
-#   demos (mandatory), fit.{state_action, features, optimizer, l2, tol, max_iter, lr},
+#   env: npz | gym | seals | car | car_nonlinear      reward: linear | mlp | custom
+#   demos (mandatory), demos_format (auto | aitl | imitation | episodes),
+#   fit.{state_action, features, optimizer, l2, tol, max_iter, lr, horizon, strict},
 #   logging.{tensorboard, figures, progress}, device, dtype, threads
 defaults:
   - fit_base

@@ -315,6 +315,81 @@ def test_fit_cli_on_the_car_world(tmp_path):
     assert float(rows[-1]["log_likelihood"]) > float(rows[0]["log_likelihood"])  # L-BFGS ascends
 
 
+def test_fit_cli_unconverged_says_so_and_strict_exits_1(tmp_path):
+    m = write_world(tmp_path / "M.npz", weights=False)
+    d = sampled_demos(tmp_path / "D.npz", n=60, horizon=60)
+    out = tmp_path / "out"
+    res = run(["env=npz", f"env.path={m}", f"demos={d}", "fit.max_iter=2", "fit.strict=true", f"hydra.run.dir={out}",
+               *QUIET, "logging.figures=false"], tmp_path, module="torch_aitl.app.fit")
+    assert res.returncode == 1, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warning: the fit did not converge (max_iter)"), res.stderr
+    assert "fit.l2" in lines[0] and "fit.max_iter" in lines[0]
+    summary = json.loads((out / "summary.json").read_text())
+    rows = read_rows(out / "metrics.csv")
+    assert summary["converged"] is False and summary["stopped"] == "max_iter" and len(rows) == 3
+    assert summary["grad_norm"] == float(rows[-1]["grad_norm"]) > 1e-7
+    assert "fit.l2" in summary["advice"] and "fit.max_iter" in summary["advice"]
+
+
+def test_fit_cli_divergence_is_one_line_about_the_fit_and_exits_2(tmp_path):
+    # One feature per state on slippery FrozenLake: sampled state counts are no policy's, so with
+    # l2 = 0 the weights run off to infinity (tests/test_fit.py shows the library's warning).
+    gymnasium = pytest.importorskip("gymnasium")
+    lake = TabularWorld.from_gymnasium(gymnasium.make("FrozenLake-v1"), gamma=0.9)
+    demos = sample_trajectories(lake.mdp, lake.expert_policy("soft", scale=20.0), lake.start_states.repeat(50),
+                                horizon=100, generator=torch.Generator().manual_seed(0))
+    save_demonstrations(tmp_path / "D.npz", demos)
+    out = tmp_path / "out"
+    res = run(["env=gym", "env.id=FrozenLake-v1", "env.gamma=0.9", f"demos={tmp_path / 'D.npz'}", f"hydra.run.dir={out}",
+               *QUIET, "logging.figures=false"], tmp_path, module="torch_aitl.app.fit")
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: the fit diverged: the parameters' norm reached"), res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stopped"] == "diverged" and summary["converged"] is False
+
+
+def test_fit_cli_finite_horizon_from_imitation_and_episode_files(tmp_path):
+    """``fit.horizon=H`` with demonstrations in imitation's .npz (found by ``demos_format=auto``) and
+    as (obs, acts) episodes: the H-step MCE condition, checked from the files alone, and the two
+    formats give the very same fit."""
+    from torch_aitl.evaluation import occupancy_from
+    from torch_aitl.interop import save_imitation_npz
+
+    H = 8
+    mdp = grid_mdp(gamma=1.0)  # undiscounted: imitation's default, finite because of the horizon
+    m = write_world(tmp_path / "M.npz", weights=False)
+    with np.load(m) as f:
+        np.savez(m, **{**dict(f), "gamma": np.array(1.0)})
+    expert = soft_value_iteration(mdp, 2.0 * torch.tensor(W, dtype=torch.float64) @ mdp.features_masked.T,
+                                  horizon=H).policy
+    starts = torch.tensor([0, 2, 6]).repeat(40)
+    demos = sample_trajectories(mdp, expert, starts, horizon=H, time_indexed=True,
+                                generator=torch.Generator().manual_seed(0))
+    save_imitation_npz(tmp_path / "traj.npz", demos)
+    states, actions = demos.states.numpy(), demos.actions.numpy()
+    np.savez(tmp_path / "episodes.npz", **{f"obs_{i}": states[i] for i in range(len(demos))},
+             **{f"acts_{i}": actions[i] for i in range(len(demos))})
+    outs = []
+    for name, fmt, horizon in (("traj.npz", "auto", H), ("episodes.npz", "episodes", "finite")):
+        out = tmp_path / name.split(".")[0]
+        res = run(["env=npz", f"env.path={m}", f"env.horizon={H}", f"demos={tmp_path / name}", f"demos_format={fmt}",
+                   f"fit.horizon={horizon}",
+                   f"hydra.run.dir={out}", *QUIET, "logging.figures=false"], tmp_path, module="torch_aitl.app.fit")
+        assert res.returncode == 0, res.stderr
+        outs.append(out)
+    summary = json.loads((outs[0] / "summary.json").read_text())
+    assert summary["converged"] and summary["horizon"] == H and summary["gamma"] == 1.0
+    with np.load(outs[0] / "reward.npz") as f, np.load(outs[1] / "reward.npz") as g:
+        assert np.array_equal(f["weights"], g["weights"])
+        policy = torch.from_numpy(f["policy"])
+    assert policy.shape == (H, 9, 5)
+    p0 = torch.bincount(starts, minlength=9).double() / len(starts)
+    mu_fit = occupancy_from(mdp, policy, p0, horizon=H) @ mdp.features_masked
+    assert (discounted_feature_counts(mdp, demos).mean(0) - mu_fit).norm() <= 1e-7 + 1e-9
+
+
 def test_the_pages_python_runs(tmp_path, monkeypatch):
     """docs/own-mdp-cli.md's python blocks, in order, given an MDP and demonstrations on disk."""
     import re

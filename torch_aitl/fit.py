@@ -55,9 +55,20 @@ from .likelihood import causal_log_likelihood
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration
 
-__all__ = ["OPTIMIZERS", "DIVERGED", "HISTORY_COLUMNS", "FitOptions", "FitResult", "check_demonstrations", "demo_occupancy", "fit_reward"]
+__all__ = ["OPTIMIZERS", "STOPS", "ADVICE", "DIVERGED", "HISTORY_COLUMNS", "FitOptions", "FitResult", "check_demonstrations", "demo_occupancy", "fit_reward"]
 
 OPTIMIZERS = ("lbfgs", "adam")
+#: Why a fit stopped (:attr:`FitResult.stopped`).
+STOPS = ("converged", "diverged", "max_iter", "line_search", "callback")
+#: What to try when a fit stops unconverged (the warning, ``summary.json``).
+ADVICE = "try l2 > 0 (fit.l2, e.g. 1e-3), more iterations (fit.max_iter) or a looser tol (fit.tol)"
+
+
+def _horizon_option(key, v):
+    """``fit.horizon``: ``None``, a positive number of steps, ``"finite"`` or ``"infinite"``."""
+    if v is None or v in ("finite", "infinite"):
+        return v
+    return integer(1, what="a positive number of steps, finite, infinite or null")(key, v)
 
 
 @dataclass
@@ -73,6 +84,10 @@ class FitOptions:
                      "stop when ||dJ/dtheta||_2 <= tol (= ||mu^D - mu^pi|| for a linear reward, l2 = 0)")
     max_iter: int = opt(500, integer(1), "optimiser iterations at most")
     lr: float = opt(0.05, number(0, lo_open=True, what="a positive finite step size"), "Adam's step size")
+    horizon: int | str | None = opt(None, _horizon_option,
+                                    "null: the world's own finite horizon if it has one (seals), else infinite; "
+                                    "H: the H-step model; finite: the world's horizon (env.horizon); infinite")
+    strict: bool = opt(False, boolean, "the command line exits 1 when the fit stops unconverged")
 
 
 _MLP = {"_target_": "torch_aitl.rewards.MLPReward"}
@@ -103,6 +118,7 @@ class FitResult:
             ``RuntimeWarning``: the parameters' norm passed :data:`DIVERGED`, the unregularised
             optimum being at infinity, or the budget ran out, or the line search stalled).
         iterations: optimiser iterations run.
+        stopped: why the fit stopped, one of :data:`STOPS`.
         options: the settings of the fit (reward, optimizer, l2, tol, max_iter, lr, seed).
         seconds: wall-clock time of the fit.
     """
@@ -119,6 +135,7 @@ class FitResult:
     iterations: int
     options: dict[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
+    stopped: str = "converged"
 
     @property
     def final(self) -> dict[str, float]:
@@ -389,6 +406,7 @@ def fit_reward(
     iterations = 0
     restarted = False
     why = f"the budget max_iter={int(max_iter)} ran out"
+    stopped = "max_iter"
     for it in range(int(max_iter) + 1):
         if "theta" not in cache or not torch.equal(cache["theta"], theta.detach()):
             closure()
@@ -396,10 +414,11 @@ def fit_reward(
         history.append(row)
         stop = callback(row) if callback is not None else None
         if row["grad_norm"] <= tol:
-            converged = True
+            converged, stopped = True, "converged"
             break
         if stop is True or it == max_iter:
-            why = why if it == max_iter else "the callback stopped it"
+            if it != max_iter:
+                why, stopped = "the callback stopped it", "callback"
             break
         before = theta.detach().clone()
         if optimizer == "lbfgs":
@@ -413,13 +432,14 @@ def fit_reward(
                 f"fit_reward: the parameters grow without bound (norm {size:.3g} after {iterations} iterations): no "
                 "reward of this form matches the demonstrations' counts exactly (sampled occupancies rarely are any "
                 "policy's, e.g. with one-hot features on a stochastic MDP); pass l2 > 0", RuntimeWarning, stacklevel=2)
-            why = None  # warned already
+            why, stopped = None, "diverged"  # warned already
             break
         if torch.equal(before, theta.detach()):
             # The line search found no better point: near the optimum the objective's changes drown
             # in round-off. Restart L-BFGS's memory once from here, then give up.
             if restarted or optimizer != "lbfgs":
                 why = "the line search found no better point (round-off near the optimum, or a flat objective)"
+                stopped = "line_search"
                 break
             restarted = True
             opt.state.clear()
@@ -429,8 +449,7 @@ def fit_reward(
     if not converged and why is not None:
         warnings.warn(
             f"fit_reward: did not converge: {why} with the gradient norm at {history[-1]['grad_norm']:.3g} > tol={tol:g} "
-            f"after {iterations} iterations; try l2 > 0 (fit.l2), more iterations (fit.max_iter) or a looser tol "
-            "(fit.tol)", RuntimeWarning, stacklevel=2)
+            f"after {iterations} iterations; {ADVICE}", RuntimeWarning, stacklevel=2)
     with torch.no_grad():
         theta_hat = theta.detach()
         r_hat = param(theta_hat, mdp).detach()
@@ -450,5 +469,5 @@ def fit_reward(
     return FitResult(
         params=theta_hat, weights=theta_hat if param.linear else None, reward=r_hat, policy=policy,
         state_action=param.state_action, mu_demo=mu_demo, mu_fit=mu_fit, history=history, converged=converged,
-        iterations=iterations, options=options, seconds=time.perf_counter() - start,
+        iterations=iterations, options=options, seconds=time.perf_counter() - start, stopped=stopped,
     )

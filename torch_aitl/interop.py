@@ -168,13 +168,45 @@ def _episode(obs: Any, acts: Any, observations: Any, where: str) -> tuple[np.nda
     return s, a.astype(np.int64)
 
 
-def demonstrations_from_episodes(episodes: Sequence[Any], *, observations: Any = None, mdp: TabularMDP | None = None
-                                 ) -> Demonstrations:
+def _read_episodes_npz(path: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Episodes from an ``.npz``: ``obs_0, acts_0, obs_1, ...`` (one pair per episode), or ``obs (N, L + 1, ...)``
+    and ``acts (N, L)`` (with ``lengths (N,)`` when they are padded)."""
+    try:
+        f = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path}: cannot read a pickle-free .npz ({err})") from None
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: holds a single array; expected an .npz of episodes (obs_i, acts_i or obs, acts)")
+    with f:
+        keys = set(f.files)
+        if {"obs", "acts"} <= keys:
+            obs, acts = f["obs"], f["acts"]
+            if obs.ndim < 2 or acts.ndim != 2 or obs.shape[:2] != (acts.shape[0], acts.shape[1] + 1):
+                raise ValueError(f"{path}: expected obs (N, L + 1, ...) and acts (N, L), got {obs.shape} and {acts.shape}")
+            lengths = f["lengths"] if "lengths" in keys else np.full(len(acts), acts.shape[1])
+            return [(o[:L + 1], a[:L]) for o, a, L in zip(obs, acts, lengths.astype(np.int64))]
+        n = sum(1 for k in keys if k.startswith("obs_"))
+        missing = [k for i in range(n) for k in (f"obs_{i}", f"acts_{i}") if k not in keys]
+        if not n or missing:
+            raise ValueError(f"{path}: arrays {sorted(keys)}; expected episodes as obs_0, acts_0, obs_1, ... or as obs "
+                             "(N, L + 1, ...) and acts (N, L)" + (f" (missing {missing[0]})" if missing else ""))
+        return [(f[f"obs_{i}"], f[f"acts_{i}"]) for i in range(n)]
+
+
+def demonstrations_from_episodes(episodes: Sequence[Any] | str | os.PathLike, *, observations: Any = None,
+                                 mdp: TabularMDP | None = None) -> Demonstrations:
     """Demonstrations from recorded gymnasium episodes: each a pair ``(obs, acts)`` or a mapping with
-    ``obs`` and ``acts``, ``obs (L + 1,)`` (the reset observation, then one per step) and ``acts (L,)``.
+    ``obs`` and ``acts``, ``obs (L + 1,)`` (the reset observation, then one per step) and ``acts (L,)``;
+    or the path of an ``.npz`` holding them (``obs_0, acts_0, obs_1, ...``, or ``obs (N, L + 1)``
+    and ``acts (N, L)`` with an optional ``lengths (N,)`` for padded episodes).
 
     ``observations (S, k)`` maps vector observations to states; ``mdp`` checks the indices.
     """
+    if isinstance(episodes, (str, os.PathLike)):
+        path = os.fspath(episodes)
+        pairs = _read_episodes_npz(path)
+        out = [_episode(o, a, observations, f"{path}: episode {i}") for i, (o, a) in enumerate(pairs)]
+        return _pack(out, None if mdp is None else mdp.num_states, None if mdp is None else mdp.num_actions)
     out = []
     for i, ep in enumerate(episodes):
         if isinstance(ep, Mapping):

@@ -24,13 +24,16 @@ from ..config import (
     opt, string,
 )
 from ..envs.tabular_config import NpzEnvConfig, required
-from ..fit import HISTORY_COLUMNS, FitOptions, FitResult, fit_reward
+from ..fit import ADVICE, HISTORY_COLUMNS, FitOptions, FitResult, fit_reward
 from ..mdp import Tensor
 from .config import register
 
-__all__ = ["FitLoggingConfig", "FitAppConfig", "load_fit_config", "run_fit", "write_fit_outputs", "main"]
+__all__ = ["DEMO_FORMATS", "FitLoggingConfig", "FitAppConfig", "load_fit_config", "read_demos", "fit_horizon", "run_fit",
+           "write_fit_outputs", "main"]
 
 _COLUMNS = HISTORY_COLUMNS
+#: The demonstration files ``aitl-fit`` reads (``demos_format``).
+DEMO_FORMATS = ("auto", "aitl", "imitation", "episodes")
 
 
 @dataclass
@@ -47,8 +50,12 @@ class FitAppConfig:
 
     env: Any = None  # an EnvConfig, chosen by name (torch_aitl.config.ENVS)
     reward: Any = None  # a RewardConfig (torch_aitl.config.REWARDS)
-    demos: str = opt("???", required("the demonstrations' .npz, as save_demonstrations writes it (demos=D.npz)"),
-                     "states (N, H+1), actions (N, H), lengths (N,) (mandatory)")
+    demos: str = opt("???", required("the demonstrations' file (demos=D.npz)"),
+                     "the demonstrations' file, in the format demos_format names (mandatory)")
+    demos_format: str = opt("auto", one_of(DEMO_FORMATS),
+                            "auto (from the file) | aitl: save_demonstrations' .npz | imitation: imitation's "
+                            "trajectories (serialize.save's directory, .npz or pickle) | episodes: an .npz of "
+                            "(obs, acts) episodes (torch_aitl.interop.demonstrations_from_episodes)")
     fit: FitOptions = field(default_factory=FitOptions)
     logging: FitLoggingConfig = field(default_factory=FitLoggingConfig)
     device: str = opt("cpu", string, "cpu | cuda[:N]")
@@ -68,7 +75,9 @@ def write_fit_outputs(out_dir: str | os.PathLike, result: FitResult, world: Any 
     * ``reward.npz``: ``reward`` ``(S,)`` or ``(S, A)`` always, ``weights`` ``(d,)`` for a linear
       reward, ``policy`` ``(S, A)``;
     * ``metrics.csv``: ``iteration, objective, log_likelihood, mu_gap, grad_norm``, one row per iteration;
-    * ``summary.json``: the settings, the final row, convergence, sizes and (with a ``world``
+    * ``summary.json``: the settings, the final row, convergence (``converged``, ``stopped``:
+      why, ``grad_norm``: the last gradient norm, and ``advice``: what to try when unconverged),
+      the horizon, sizes and (with a ``world``
       whose feature names match the weights) the weights by feature name;
     * ``tensorboard/``: the same scalars (skipped when ``tensorboard`` is False or not installed);
     * ``fit.png``: the learned reward (``max_a r(s, a)`` for a state-action reward) over the
@@ -94,11 +103,14 @@ def write_fit_outputs(out_dir: str | os.PathLike, result: FitResult, world: Any 
 
     mdp = getattr(world, "mdp", None)
     summary: dict[str, Any] = {
-        "converged": result.converged, "iterations": result.iterations, "seconds": result.seconds,
+        "converged": result.converged, "stopped": result.stopped, "grad_norm": result.final["grad_norm"],
+        "horizon": result.options.get("horizon"), "iterations": result.iterations, "seconds": result.seconds,
         "final": {k: result.final[k] for k in _COLUMNS[1:]}, "options": result.options,
         "state_action": result.state_action, "reward_shape": list(result.reward.shape),
         "mu_demo": result.mu_demo.tolist() if result.mu_demo.numel() <= 64 else None,
     }
+    if not result.converged:
+        summary["advice"] = ADVICE
     if world is not None:
         summary["world"] = getattr(world, "name", type(world).__name__)
         names = getattr(world, "feature_names", None)
@@ -216,19 +228,73 @@ def _load_features(path: str) -> Tensor:
     return torch.from_numpy(arr)
 
 
-def run_fit(c: FitAppConfig, out_dir: str) -> tuple[FitResult, dict[str, str]]:
-    """Build the world, read the demonstrations, fit, write the outputs into ``out_dir``."""
+def fit_horizon(c: FitAppConfig, world: Any) -> int | None:
+    """The fit's horizon: ``fit.horizon`` (``null``: the world's own finite horizon, ``world.finite_horizon``,
+    which seals' environments have and other worlds do not; ``finite``: ``world.horizon``; ``infinite``: ``None``)."""
+    h = c.fit.horizon
+    if h is None:
+        return getattr(world, "finite_horizon", None)
+    if h == "infinite":
+        return None
+    if h == "finite":
+        return int(world.horizon)
+    return int(h)
+
+
+def _format_of(path: str) -> str:
+    """The format of a demonstrations file, from its layout (``demos_format=auto``)."""
+    if os.path.isdir(path):
+        return "imitation"  # serialize.save's HuggingFace directory
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            keys = set(getattr(f, "files", ()))
+    except (OSError, ValueError):
+        return "imitation"  # not a pickle-free .npz: imitation's old pickles (or unreadable: said there)
+    if {"states", "actions", "lengths"} <= keys:
+        return "aitl"
+    if {"obs", "acts", "indices"} <= keys:
+        return "imitation"
+    return "episodes"
+
+
+def read_demos(path: str, fmt: str, world: Any):
+    """The demonstrations in ``path`` (format ``fmt``, one of :data:`DEMO_FORMATS`) for ``world``'s MDP,
+    vector observations mapped to states by ``world.observations`` where the world has them (seals' POMDPs).
+
+    Raises:
+        ConfigError: naming ``demos``, for a file that cannot be read or is not in that format.
+    """
     from ..demonstrations import load_demonstrations
+    from ..interop import demonstrations_from_episodes, demonstrations_from_imitation
+
+    if not os.path.exists(path):
+        raise ConfigError(f"demos={path!r} is invalid; expected a readable file or directory of demonstrations "
+                          "(no such file or directory)")
+    fmt = _format_of(path) if fmt == "auto" else fmt
+    mdp, obs = world.mdp, getattr(world, "observations", None)
+    try:
+        if fmt == "aitl":
+            return load_demonstrations(path, mdp)
+        read = demonstrations_from_imitation if fmt == "imitation" else demonstrations_from_episodes
+        demos = read(path, observations=obs, mdp=mdp).to(mdp.device)
+        demos.check(mdp)
+        return demos
+    except (OSError, ValueError, ImportError) as err:
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ConfigError(f"demos={path!r} is invalid; expected {fmt} demonstrations for this world ({msg})") from None
+
+
+def run_fit(c: FitAppConfig, out_dir: str) -> tuple[FitResult, dict[str, str]]:
+    """Build the world, read the demonstrations, fit, write the outputs into ``out_dir``.
+
+    The fit's warnings (:func:`~torch_aitl.fit.fit_reward` warns whenever it stops unconverged)
+    are left to the caller: :attr:`FitResult.stopped` and ``summary.json`` say the same.
+    """
+    import warnings
 
     dtype = {"float64": torch.float64, "float32": torch.float32}[c.dtype]
     world = c.env.build(dtype=dtype, device=c.device)
-    try:
-        demos = load_demonstrations(c.demos, world.mdp)
-    except OSError as err:
-        raise ConfigError(f"demos={c.demos!r} is invalid; expected a readable .npz of demonstrations "
-                          f"({type(err).__name__}: {err})") from None
-    except ValueError as err:
-        raise ValueError(f"demos={c.demos!r}: {err}") from None
+    demos = read_demos(c.demos, c.demos_format, world)
     features = None if c.fit.features is None else _load_features(c.fit.features)
     reward = c.reward.model if c.reward.neural else "linear"
     seed = c.reward.init_seed if c.reward.neural else NeuralRewardConfig.init_seed
@@ -245,9 +311,11 @@ def run_fit(c: FitAppConfig, out_dir: str) -> tuple[FitResult, dict[str, str]]:
             bar.set_postfix(grad_norm=f"{row['grad_norm']:.2e}", ll=f"{row['log_likelihood']:.4g}")
 
     try:
-        result = fit_reward(world.mdp, demos, reward=reward, state_action=c.fit.state_action, features=features,
-                            optimizer=c.fit.optimizer, l2=c.fit.l2, tol=c.fit.tol, max_iter=c.fit.max_iter,
-                            lr=c.fit.lr, seed=seed, callback=progress)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            result = fit_reward(world.mdp, demos, reward=reward, state_action=c.fit.state_action, features=features,
+                                optimizer=c.fit.optimizer, l2=c.fit.l2, tol=c.fit.tol, max_iter=c.fit.max_iter,
+                                lr=c.fit.lr, seed=seed, callback=progress, horizon=fit_horizon(c, world))
     finally:
         if bar is not None:
             bar.close()
@@ -258,8 +326,10 @@ def run_fit(c: FitAppConfig, out_dir: str) -> tuple[FitResult, dict[str, str]]:
 def main() -> None:
     """``aitl-fit env=npz env.path=M.npz demos=D.npz`` (conf/fit.yaml; docs/own-mdp-cli.md).
 
-    Exit status 2 with one line on bad input (``error: <key>=<value> is invalid; expected ...``);
-    the last line printed says where the outputs are.
+    Exit status 2 with one line on bad input (``error: <key>=<value> is invalid; expected ...``)
+    and on a fit that diverges (``error: the fit diverged ...``, its outputs written); a fit that
+    stops unconverged says so in one ``warning:`` line on stderr and exits 1 with
+    ``fit.strict=true`` (0 otherwise). The last line printed says where the outputs are.
     """
     import sys
 
@@ -284,6 +354,16 @@ def main() -> None:
         print(f"fit {status} after {result.iterations} iterations: log-likelihood {f['log_likelihood']:.6g}, "
               f"||mu^D - mu^pi|| {f['mu_gap']:.3g}, grad norm {f['grad_norm']:.3g}")
         print(f"outputs: {out_dir}")
+        if result.stopped == "diverged":
+            print(f"error: the fit diverged: the parameters' norm reached {float(result.params.norm()):.3g} after "
+                  f"{result.iterations} iterations (no reward of this form matches the demonstrations' counts); "
+                  f"set fit.l2 > 0 (outputs in {out_dir})", file=sys.stderr)
+            sys.exit(2)
+        if not result.converged:
+            print(f"warning: the fit did not converge ({result.stopped}): gradient norm {f['grad_norm']:.3g} > "
+                  f"fit.tol={c.fit.tol:g} after {result.iterations} iterations; {ADVICE}", file=sys.stderr)
+            if c.fit.strict:
+                sys.exit(1)
 
     app()
 

@@ -69,7 +69,12 @@ def effective_horizon(gamma: float, tail: float = HORIZON_TAIL) -> int:
 
 def _default_horizon(mdp: TabularMDP) -> int:
     depth = mdp.depth
-    return depth if depth is not None and depth > 0 else effective_horizon(mdp.gamma)
+    if depth is not None and depth > 0:
+        return depth
+    if mdp.gamma >= 1.0:
+        raise ValueError("horizon: an undiscounted MDP (gamma = 1) whose trajectories need not end has no default "
+                         "horizon; expected one (env.horizon=H on the command line, or the file's `horizon`)")
+    return effective_horizon(mdp.gamma)
 
 
 def _parse_tasks(tasks: Any, mdp: TabularMDP) -> tuple[tuple[int, ...], ...]:
