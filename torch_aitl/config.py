@@ -739,8 +739,8 @@ def _check_scales(c: Config) -> None:
 
     eps, big = torch.finfo(c.torch_dtype).eps, torch.finfo(c.torch_dtype).max
     gamma = c.env.discount()
-    if gamma is None:
-        return
+    if gamma is None or gamma >= 1.0:
+        return  # undiscounted: only finite-horizon sums, bounded by the horizon, are planned
     horizon = 1.0 / (1.0 - gamma)
     limit = 1.0 / eps
     phi = c.env.max_feature_norm()
@@ -772,4 +772,4 @@ def validate(cfg: Any) -> Config | None:
     return load_config(raw)
 
 
-from .envs import tabular_config  # noqa: E402,F401  (registers env=npz and env=gym; it imports this module)
+from .envs import seals_config, tabular_config  # noqa: E402,F401  (register env=npz, gym, seals; they import this module)

@@ -58,7 +58,13 @@ class World(Protocol):
 
 
 class WorldBase:
-    """Defaults for the members of :class:`World` that do not depend on the world's structure."""
+    """Defaults for the members of :class:`World` that do not depend on the world's structure.
+
+    ``finite_horizon``: ``H`` for a world whose own model is finite-horizon (fits and learners
+    then default to the ``H``-step model), ``None`` (the default) for an infinite-horizon one.
+    """
+
+    finite_horizon: int | None = None
 
     @property
     def horizon(self) -> int:

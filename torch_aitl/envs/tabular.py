@@ -135,6 +135,11 @@ class TabularWorld:
         action_names: one short label per action (the arrows of :meth:`render`).
         cell_labels: one character per grid cell (e.g. FrozenLake's ``S F H G``), or ``None``.
         name: where the world came from (for summaries).
+        finite_horizon: ``H`` when the environment's own model is finite-horizon (seals' tabular
+            environments: episodes of exactly ``H`` steps; fits and learners then default to the
+            ``H``-step model), else ``None`` (``horizon`` only truncates sampled demonstrations).
+        observations: ``(S, k)`` what the environment shows of each state, when that is not the
+            state index (seals' POMDPs): maps recorded observations back to states.
     """
 
     mdp: TabularMDP
@@ -147,6 +152,8 @@ class TabularWorld:
     cell_labels: tuple[str, ...] | None = None
     name: str = "tabular"
     _reward: Tensor | None = None  # the expert's reward table when not given by true_weights
+    finite_horizon: int | None = None
+    observations: Tensor | None = None
 
     def __post_init__(self) -> None:
         mdp = self.mdp
@@ -177,6 +184,15 @@ class TabularWorld:
             if rows < 1 or cols < 1 or rows * cols > S:
                 raise ValueError(f"grid_shape: expected (rows, cols) with rows * cols <= S = {S}, got {tuple(self.grid_shape)}")
             self.grid_shape = (rows, cols)
+        if self.finite_horizon is not None:
+            if isinstance(self.finite_horizon, bool) or int(self.finite_horizon) != self.finite_horizon or self.finite_horizon < 1:
+                raise ValueError(f"finite_horizon: expected a positive number of steps or None, got {self.finite_horizon!r}")
+            self.finite_horizon = int(self.finite_horizon)
+        if self.observations is not None:
+            obs = torch.as_tensor(self.observations)
+            if obs.dim() != 2 or obs.shape[0] != S:
+                raise ValueError(f"observations: expected shape (S, k) with S = {S}, got {tuple(obs.shape)}")
+            self.observations = obs
         if self.action_names is not None and len(self.action_names) != A:
             raise ValueError(f"action_names: expected {A} names (one per action), got {len(self.action_names)}")
         given = self.tasks is not None
@@ -196,8 +212,10 @@ class TabularWorld:
     def from_mdp(cls, mdp: TabularMDP, *, true_weights: Any = None, true_reward: Any = None, tasks: Any = None,
                  horizon: int | None = None, feature_names: Sequence[str] | None = None,
                  grid_shape: tuple[int, int] | None = None, action_names: Sequence[str] | None = None,
-                 cell_labels: Sequence[str] | None = None, name: str = "tabular") -> "TabularWorld":
-        """A world for ``mdp``; the expert's reward is ``true_weights (d,)`` or ``true_reward (S,) / (S, A)``."""
+                 cell_labels: Sequence[str] | None = None, name: str = "tabular", finite_horizon: int | None = None,
+                 observations: Any = None) -> "TabularWorld":
+        """A world for ``mdp``; the expert's reward is ``true_weights (d,)`` or ``true_reward (S,) / (S, A)``
+        (``finite_horizon``, ``observations``: see the class's attributes)."""
         names = tuple(f"f{k}" for k in range(mdp.num_features)) if feature_names is None else tuple(str(n) for n in feature_names)
         def table(x):
             return None if x is None else torch.as_tensor(np.asarray(x.cpu() if isinstance(x, Tensor) else x), device=mdp.device)
@@ -206,7 +224,7 @@ class TabularWorld:
                    _default_horizon(mdp) if horizon is None else horizon, grid_shape,
                    None if action_names is None else tuple(str(a) for a in action_names),
                    None if cell_labels is None else tuple(str(c) for c in cell_labels), name,
-                   table(true_reward))
+                   table(true_reward), finite_horizon, observations)
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike, *, true_weights: Any = None, tasks: Any = None,
