@@ -79,10 +79,32 @@ def test_causal_log_likelihood_batched_log_policies():
     demos = sample_trajectories(mdp, torch.ones(6, 3) / 3, torch.randint(0, 5, (10,), generator=g), horizon=6,
                                 generator=g)
     lps = random_log_policy(6, 3, seed=4, batch=(4,))
-    out = causal_log_likelihood(lps, demos, mdp.gamma)
+    out = causal_log_likelihood(lps, demos, mdp.gamma, batched=True)
     assert out.shape == (4, 10)
     for b in range(4):
         torch.testing.assert_close(out[b], loop_log_likelihood(lps[b], demos, mdp.gamma), rtol=0, atol=1e-12)
+
+
+def test_a_time_indexed_log_policy_without_horizon_is_refused_not_read_as_a_batch():
+    # (H, S, A) = (4, 6, 3) looks like 4 stationary policies: without horizon= (or batched=True)
+    # it used to come back as a (4, N) table of wrong numbers.
+    mdp = stochastic_mdp()
+    demos = sample_trajectories(mdp, torch.ones(6, 3) / 3, torch.arange(5), horizon=4,
+                                generator=torch.Generator().manual_seed(3))
+    lp = random_log_policy(6, 3, seed=5, batch=(4,))
+    with pytest.raises(ValueError, match=r"^log_policy: got \(4, 6, 3\), expected a stationary \(S, A\) = \(6, 3\) "
+                                         r"log-policy; a time-indexed \(H, S, A\) one needs horizon=4, a batch of 4 "):
+        causal_log_likelihood(lp, demos, mdp.gamma)
+    with pytest.raises(ValueError, match=r"^log_policy: with horizon=4 expected .* got \(2, 4, 6, 3\)"):
+        causal_log_likelihood(lp.expand(2, 4, 6, 3), demos, mdp.gamma, horizon=4)
+    # read as time (each step its own slice) with horizon=, as a batch with batched=True
+    timed = causal_log_likelihood(lp, demos, mdp.gamma, horizon=4)
+    t = torch.arange(4).expand(5, 4)
+    s, a = demos.states[:, :-1].clamp_min(0), demos.actions.clamp_min(0)
+    disc = mdp.gamma ** torch.arange(4, dtype=lp.dtype)
+    torch.testing.assert_close(timed, (torch.where(demos.mask, lp[t, s, a], 0.0) * disc).sum(-1), rtol=0, atol=1e-12)
+    assert causal_log_likelihood(lp, demos, mdp.gamma, batched=True).shape == (4, 5)
+    assert causal_log_likelihood(lp.expand(2, 4, 6, 3), demos, mdp.gamma, horizon=4, batched=True).shape == (2, 5)
 
 
 def test_causal_log_likelihood_by_hand():

@@ -22,29 +22,41 @@ __all__ = ["causal_log_likelihood", "expected_causal_log_likelihood"]
 
 
 def causal_log_likelihood(log_policy: Tensor, demos: Demonstrations, gamma: float, *,
-                          horizon: int | None = None) -> Tensor:
+                          horizon: int | None = None, batched: bool = False) -> Tensor:
     """Discounted causal log-likelihood of each trajectory, ``sum_tau gamma^tau log pi_tau(a_tau | s_tau)``.
 
     Args:
-        log_policy: ``(..., S, A)`` log-probabilities (e.g. ``soft_value_iteration(...).log_policy``),
-            the leading axes a batch of policies; with ``horizon=H`` a time-indexed
-            ``(..., H, S, A)`` one (``soft_value_iteration(..., horizon=H).log_policy``), step ``tau``
-            scored by ``log_policy[..., tau, :, :]``. The time axis is read as time only when
-            ``horizon`` says so.
+        log_policy: ``(S, A)`` log-probabilities (e.g. ``soft_value_iteration(...).log_policy``); with
+            ``horizon=H`` a time-indexed ``(H, S, A)`` one (``soft_value_iteration(..., horizon=H).log_policy``),
+            step ``tau`` scored by ``log_policy[tau]``. With ``batched=True`` leading axes before
+            those are a batch of policies: ``(..., S, A)`` or ``(..., H, S, A)``.
+        batched: whether ``log_policy`` has batch axes. Said explicitly because a batch of ``B``
+            stationary policies ``(B, S, A)`` and a time-indexed ``(H, S, A)`` one look alike.
         demos: ``N`` trajectories (with ``horizon=H``, of at most ``H`` steps).
         gamma: discount in ``[0, 1]``.
         horizon: ``None`` for a stationary policy, else the length ``H`` of the time axis.
 
     Returns:
-        ``(..., N)``.
+        ``(N,)``, or ``(..., N)`` with ``batched=True``.
 
     Raises:
-        ValueError: for a log-policy whose shape does not match ``horizon`` (naming both), or
-            trajectories longer than ``horizon``.
+        ValueError: for a log-policy whose shape does not match ``horizon`` and ``batched``
+            (naming the argument and both shapes: an ``(H, S, A)`` log-policy without ``horizon=``
+            is refused, not read as ``H`` policies), or trajectories longer than ``horizon``.
     """
     mask = demos.mask
     s = demos.states[:, :-1].clamp_min(0)
     a = demos.actions.clamp_min(0)
+    core = 2 if horizon is None else 3  # the policy's own axes: (S, A) or (H, S, A)
+    if not batched and log_policy.dim() != core:
+        shape = tuple(log_policy.shape)
+        if horizon is None and log_policy.dim() == 3:
+            raise ValueError(f"log_policy: got {shape}, expected a stationary (S, A) = {shape[-2:]} log-policy; a "
+                             f"time-indexed (H, S, A) one needs horizon={shape[0]}, a batch of {shape[0]} (S, A) "
+                             "policies batched=True")
+        want = ("expected a stationary (S, A) log-policy" if horizon is None else
+                f"with horizon={horizon} expected a time-indexed (H, S, A) log-policy with H = {horizon}")
+        raise ValueError(f"log_policy: {want} (batched=True for leading batch axes), got {shape}")
     if horizon is None:
         if log_policy.dim() < 2:
             raise ValueError(f"log_policy: expected a stationary (..., S, A) log-policy, got {tuple(log_policy.shape)}")
