@@ -61,7 +61,7 @@ OPTIMIZERS = ("lbfgs", "adam")
 #: Why a fit stopped (:attr:`FitResult.stopped`).
 STOPS = ("converged", "diverged", "max_iter", "line_search", "callback")
 #: What to try when a fit stops unconverged (the warning, ``summary.json``).
-ADVICE = "try l2 > 0 (fit.l2, e.g. 1e-3), more iterations (fit.max_iter) or a looser tol (fit.tol)"
+ADVICE = "try l2 > 0 (fit.l2), more iterations (fit.max_iter) or a looser tol (fit.tol)"
 
 
 def _horizon_option(key, v):
