@@ -42,6 +42,7 @@ INIT_METHODS = ("newton", "lbfgs", "gradient")
 OPTIMIZERS = ("sgd", "adam")
 FIT_OPTIMIZERS = ("lbfgs", "adam", "sgd")
 DTYPES = ("float64", "float32")
+LEARNER_HORIZONS = ("auto", "finite", "infinite")
 
 
 class ConfigError(ValueError):
@@ -316,6 +317,9 @@ class LearnerConfig:
     schedule: str = opt("constant", one_of(SCHEDULES), "constant | inv_sqrt (eta / sqrt(t)) | inv_t (eta / t)")
     radius: float = opt(31.6227766, number(0, lo_open=True, what="a positive finite radius r of Omega"),
                         "r, Omega = {||lambda||_2 <= r}; about 10 sqrt(d) for the car world's d = 10")
+    horizon: str = opt("auto", one_of(LEARNER_HORIZONS),
+                       "auto: the world's own model (finite-horizon on seals' environments, else infinite) | "
+                       "finite: soft VI over env.horizon steps (time-indexed policies) | infinite")
     init: InitConfig = field(default_factory=InitConfig)
 
 

@@ -21,13 +21,17 @@ from .demonstrations import demo_occupancies
 from .envs import make_world
 from .envs.base import World
 from .evaluation import policy_value
-from .learners import Learner, NeuralMCEIRL, SequentialMCEIRL, batch_groups, pretrain_linear, pretrain_neural, refresh_together
+from .learners import (
+    FiniteHorizonMCEIRL, Learner, NeuralMCEIRL, SequentialMCEIRL, batch_groups, pretrain_linear, pretrain_neural,
+    refresh_together,
+)
 from .mdp import Tensor
 from .rewards import FunctionalReward, make_reward_model
 from .targets import Target, expert_policy_for, linear_target_from_config, make_neural_target
 from .teachers import RunStreams, Teacher, TeachingContext, make_teacher
 
-__all__ = ["Experiment", "History", "Probes", "run_batched", "build_world", "build_experiment", "build_experiments", "init_starts"]
+__all__ = ["Experiment", "History", "Probes", "run_batched", "build_world", "build_experiment", "build_experiments", "init_starts",
+           "model_horizon"]
 
 METRICS = ("lambda_dist", "reward_dist", "reward_dist_id", "value_gap")
 
@@ -210,7 +214,8 @@ class Experiment:
         averaged = self.teacher.averaged_output
         mdp, tgt = self.world.mdp, self.target
         pol = self.learner.output_policy(averaged)
-        value = policy_value(mdp, pol, tgt.true_reward, state_action=tgt.true_reward.dim() == 2) @ mdp.initial
+        value = policy_value(mdp, pol, tgt.true_reward, state_action=tgt.true_reward.dim() == 2,
+                             horizon=self.learner.horizon) @ mdp.initial
         lam = self.learner.averaged_params() if averaged else self.learner.params
         extra = self.target.metrics(self.learner.reward())
         return {
@@ -310,6 +315,32 @@ def _neural_parts(c: Config, world: World, starts: Tensor, streams: RunStreams, 
     return target, learner
 
 
+def model_horizon(c: Config, world: World) -> int | None:
+    """The learner's horizon: ``None`` for the infinite-horizon model, else ``H`` (``learner.horizon``:
+    ``finite`` is the world's ``horizon``, ``auto`` the world's own ``finite_horizon``, if any).
+
+    Raises:
+        ConfigError: naming the key, for what the ``H``-step model does not cover (a reward network,
+            rollout feedback, the curriculum teacher, the hard expert).
+    """
+    from .config import _fail
+
+    h = c.learner.horizon
+    H = None if h == "infinite" else int(world.horizon) if h == "finite" else getattr(world, "finite_horizon", None)
+    if H is None:
+        return None
+    why = f"with the {H}-step model (learner.horizon={h}; learner.horizon=infinite for the infinite-horizon one)"
+    if c.reward.neural:
+        _fail("reward.name", c.reward.name, f"linear {why}")
+    if getattr(c.teacher, "feedback", "omniscient") != "omniscient":
+        _fail("teacher.feedback", c.teacher.feedback, f"'omniscient' {why}")
+    if c.teacher.name == "curriculum":
+        _fail("teacher.name", c.teacher.name, f"one of assistive, agnostic, synthetic, blackbox {why}")
+    if c.expert.kind != "soft":
+        _fail("expert.kind", c.expert.kind, f"'soft' {why}")
+    return H
+
+
 def _world_key(c: Config) -> tuple:
     return ("world", repr(c.env), c.dtype, c.device)
 
@@ -339,23 +370,24 @@ def build_experiment(cfg: Any, run_ids: list[int] | None = None, *, shared: dict
     mdp = world.mdp
     streams = RunStreams(c.seed, run_ids, device=device)
     starts = init_starts(world, c.init_tasks)
+    H = model_horizon(c, world)
     if c.reward.neural:
         target, learner = _neural_parts(c, world, starts, streams, R)
     else:
-        target_key = world_key + ("target", repr(c.expert), c.learner.radius)
-        target = _memo(shared, target_key, lambda: linear_target_from_config(c, world))
+        target_key = world_key + ("target", repr(c.expert), c.learner.radius) + (() if H is None else ("horizon", H))
+        target = _memo(shared, target_key, lambda: linear_target_from_config(c, world, horizon=H))
         init = c.learner.init
 
         def first_params() -> Tensor:
             return pretrain_linear(mdp, target, starts, runs=R, method=init.method, lr=init.lr, iters=init.iters,
                                    radius=c.learner.radius, demos_per_task=init.demos_per_task,
-                                   horizon=world.horizon, streams=streams)
+                                   horizon=world.horizon, streams=streams, model_horizon=H)
 
         # Sampled pre-training draws from the runs' streams: never shared, so the streams stay in step.
         lam1 = (first_params() if init.demos_per_task > 0 else
                 _memo(shared, target_key + ("init", tuple(c.init_tasks), repr(init), R), first_params).clone())
-        learner = SequentialMCEIRL(mdp, lam1, eta=c.learner.eta, schedule=c.learner.schedule,
-                                   radius=c.learner.radius, eval_reward=target.true_reward)
+        kw = dict(eta=c.learner.eta, schedule=c.learner.schedule, radius=c.learner.radius, eval_reward=target.true_reward)
+        learner = (SequentialMCEIRL(mdp, lam1, **kw) if H is None else FiniteHorizonMCEIRL(mdp, lam1, horizon=H, **kw))
     ctx = TeachingContext(mdp, target, torch.nonzero(mdp.initial > 0).squeeze(-1), world.horizon, c.steps, streams,
                           occupancy=demo_occupancies if learner.needs_occupancy else None)
     teacher = make_teacher(c.teacher.name, ctx, **c.teacher.options())

@@ -27,7 +27,7 @@ import torch
 
 from .config import FIT_OPTIMIZERS, INIT_METHODS, OPTIMIZERS, SCHEDULES
 from .demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
-from .evaluation import feature_expectations, occupancy_from, policy_reward, solve_forward
+from .evaluation import feature_expectations, occupancy_from, policy_reward, policy_value, solve_forward
 from .layers import soft_evaluate
 from .layers import supports as supports_fused
 from .mdp import TabularMDP, Tensor
@@ -39,7 +39,7 @@ __all__ = [
     "batch_mce_irl_newton", "batch_mce_irl_damped",
     "mce_log_likelihood", "dual_objective", "batch_fit", "lbfgs_fit", "adam_step", "pretrain", "expert_samples",
     "pretrain_linear", "pretrain_neural", "batch_groups", "refresh_together", "LBFGS_OPTIONS", "LinearWarmStart",
-    "extrapolate_values", "BATCH_METHODS", "FitDiverged",
+    "extrapolate_values", "BATCH_METHODS", "FitDiverged", "FiniteHorizonMCEIRL", "finite_horizon_stats",
 ]
 
 #: The batch MCE-IRL optimisers, one list for every caller (:func:`batch_mce_irl`'s ``method``).
@@ -294,6 +294,8 @@ class Learner(ABC):
     """
 
     needs_occupancy = False
+    #: ``None``: the infinite-horizon model; ``H``: the ``H``-step one (:class:`FiniteHorizonMCEIRL`).
+    horizon: int | None = None
 
     def __init__(self, mdp: TabularMDP, *, eta: float, schedule: str, radius: float, eval_reward: Tensor | None,
                  eta_key: str) -> None:
@@ -391,7 +393,8 @@ class Learner(ABC):
 
     def refreshes_with(self, other: "Learner") -> bool:
         """Whether one :func:`policy_stats` call can refresh both (same MDP and evaluation reward, by value)."""
-        return _same_mdp(self.mdp, other.mdp) and _same_reward(self.eval_reward, other.eval_reward)
+        return (self.horizon == other.horizon and _same_mdp(self.mdp, other.mdp)
+                and _same_reward(self.eval_reward, other.eval_reward))
 
 
 class SequentialMCEIRL(Learner):
@@ -449,6 +452,56 @@ class SequentialMCEIRL(Learner):
         self.lam_sum = state["lam_sum"].to(self.mdp.dtype)
         self.t = int(state["t"])
         self._load_warm(state)
+
+
+def finite_horizon_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = None, *,
+                         horizon: int) -> PolicyStats:
+    """:class:`PolicyStats` of the ``horizon``-step model of rewards ``reward (R, S)``.
+
+    ``policy (R, H, S, A)``: the time-indexed soft-optimal policy (soft VI over ``H`` steps);
+    ``mu (R, S, d)``: its ``H``-step feature expectations from every state at step 0,
+    ``sum_{t<H} gamma^t E[phi(s_t) | s_0 = s]``; ``value (R, S)``: its ``H``-step value under
+    ``eval_reward`` (``(S,)`` or ``(S, A)``); ``V`` ``None`` (the backward recursion is exact and
+    needs no warm start). Constants (no autograd graph). Any ``gamma`` in ``[0, 1]``.
+    """
+    policy = soft_value_iteration(mdp, reward.detach(), horizon=horizon).policy.detach()
+    mu = feature_expectations(mdp, policy, horizon=horizon)
+    value = None
+    if eval_reward is not None:
+        value = policy_value(mdp, policy, eval_reward.detach(), state_action=eval_reward.dim() == 2, horizon=horizon)
+    return PolicyStats(policy, mu, value, None)
+
+
+class FiniteHorizonMCEIRL(SequentialMCEIRL):
+    """Algorithm 2 on the ``H``-step model: :class:`SequentialMCEIRL`'s update, its policy the
+    time-indexed soft-optimal one over ``horizon`` steps and ``mu^{pi_t, s}`` its ``H``-step
+    feature expectations (:func:`finite_horizon_stats`), so the gradient ``mu^{pi_t, s} - mu^xi``
+    is that of the ``H``-step causal log-likelihood of demonstrations of at most ``H`` steps.
+
+    ``stats.policy`` is ``(R, H, S, A)``. Each learner refreshes alone (:meth:`refreshes_with` is
+    False: :func:`refresh_together`'s batched solve is the infinite-horizon one).
+
+    Args: as :class:`SequentialMCEIRL`, and ``horizon`` the number of steps ``H``.
+    """
+
+    def __init__(self, mdp: TabularMDP, lam1: Tensor, *, horizon: int, eta: float, schedule: str = "constant",
+                 radius: float = float("inf"), eval_reward: Tensor | None = None) -> None:
+        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon: expected a positive number of steps, got {horizon!r}")
+        self.horizon = int(horizon)
+        super().__init__(mdp, lam1, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward)
+
+    def refresh(self, init: Tensor | None = None) -> None:
+        self.set_stats(finite_horizon_stats(self.mdp, self.reward(), self.eval_reward, horizon=self.horizon))
+
+    def refreshes_with(self, other: "Learner") -> bool:
+        return False
+
+    def output_policy(self, averaged: bool) -> Tensor:
+        """``(R, H, S, A)``: the time-indexed policy of the averaged reward if ``averaged``, else ``pi_{T+1}``."""
+        if not averaged:
+            return self.stats.policy
+        return soft_value_iteration(self.mdp, self.averaged_reward(), horizon=self.horizon).policy.detach()
 
 
 def adam_step(theta: Tensor, g: Tensor, m: Tensor, v: Tensor, k: int, lr: float, *,
@@ -984,7 +1037,8 @@ def expert_samples(mdp: TabularMDP, expert_policy: Tensor, starts: Tensor, summa
         raise ValueError("pre-training: sampled demonstrations (learner.init.demos_per_task > 0) need run streams")
     u = streams.uniform(len(starts) * per_start, horizon, 2)  # (R, K*N, H, 2)
     rep = starts.repeat_interleave(per_start).repeat(runs)
-    demos = sample_trajectories(mdp, expert_policy, rep, horizon=horizon, uniforms=u.reshape(-1, horizon, 2))
+    demos = sample_trajectories(mdp, expert_policy, rep, horizon=horizon, uniforms=u.reshape(-1, horizon, 2),
+                                time_indexed=expert_policy.dim() == 3)
     return summarise(mdp, demos).reshape(runs, len(starts), per_start, -1)
 
 
@@ -1003,14 +1057,16 @@ def pretrain(fit: Callable[[Tensor], Tensor], exact: Callable[[], Tensor], sampl
 
 def pretrain_linear(mdp: TabularMDP, target, starts: Tensor, *, runs: int, method: str = "newton", lr: float = 0.5,
                     iters: int = 300, radius: float = float("inf"), demos_per_task: int = 0, horizon: int = 10,
-                    streams=None) -> Tensor:
+                    streams=None, model_horizon: int | None = None) -> Tensor:
     """``lambda_1 (R, d)``: batch MCE-IRL from 0 on ``starts (K,)`` (every lane of the initial tasks).
 
     ``method="newton"`` (:func:`batch_mce_irl_newton`) or ``"lbfgs"`` (:func:`batch_mce_irl_lbfgs`,
     ``torch.optim``) fits to convergence (the learner fully has those skills; the two agree to
     their tolerances), then projects onto Omega; ``"gradient"`` runs ``iters`` projected gradient steps of size ``lr`` (a partial fit).
     What it fits: the expert's exact feature expectations ``target.mu_expert`` there, or
-    ``demos_per_task`` sampled demonstrations per start state (see :func:`pretrain`).
+    ``demos_per_task`` sampled demonstrations per start state (see :func:`pretrain`), each
+    ``horizon`` steps long. ``model_horizon=H`` fits the ``H``-step model (:class:`FiniteHorizonMCEIRL`'s;
+    the expert's policy is then time-indexed).
     """
     if method not in INIT_METHODS:
         raise ValueError(f"learner.init.method: unknown {method!r}; expected one of {INIT_METHODS}")
@@ -1021,12 +1077,12 @@ def pretrain_linear(mdp: TabularMDP, target, starts: Tensor, *, runs: int, metho
         if mu.dim() == 4:
             mu = mu.mean(2)
         if method == "gradient":
-            return batch_mce_irl(mdp, mu, starts, lr=lr, iters=iters, radius=radius)
+            return batch_mce_irl(mdp, mu, starts, lr=lr, iters=iters, radius=radius, horizon=model_horizon)
         if method == "newton":  # every run at once
-            return project_ball(batch_mce_irl_newton(mdp, mu, starts), radius)
+            return project_ball(batch_mce_irl_newton(mdp, mu, starts, horizon=model_horizon), radius)
         if mu.dim() == 3:  # set-up only: one L-BFGS fit per run
             return torch.stack([fit(m) for m in mu])
-        return project_ball(batch_mce_irl_lbfgs(mdp, mu, starts), radius)
+        return project_ball(batch_mce_irl_lbfgs(mdp, mu, starts, horizon=model_horizon), radius)
 
     return pretrain(fit, lambda: target.mu_expert[starts],
                     lambda: expert_samples(mdp, target.expert_policy, starts, discounted_feature_counts, runs=runs,

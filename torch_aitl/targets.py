@@ -20,6 +20,10 @@ is defined in it:
 * an expert whose reward is not linear in the features (:func:`linear_target_for_expert`):
   ``lambda*`` is the batch MCE-IRL fit to it, the best linear explanation.
 
+With ``horizon=H`` (a :class:`~torch_aitl.learners.FiniteHorizonMCEIRL` learner) every statistic is
+the ``H``-step model's: the expert is the time-indexed soft-optimal policy ``(H, S, A)``, ``mu``
+and values sum the first ``H`` steps, the Fisher matrix is ``d mu / d lambda`` of that model.
+
 A reward module's ``theta*`` is not identifiable either: every ``theta`` whose reward differs
 from ``R_{theta*}`` by a policy-invariant reward (:func:`shaping_free_projector`) explains the
 expert equally well, and so does every ``theta`` with the same reward (network symmetries). So
@@ -36,8 +40,8 @@ from dataclasses import dataclass
 import torch
 
 from .config import EXPERTS, Config
-from .evaluation import DENSE_LIMIT, feature_expectations, policy_reward, solve_forward, start_occupancies
-from .learners import batch_fit, batch_mce_irl, batch_mce_irl_damped, policy_stats
+from .evaluation import DENSE_LIMIT, feature_expectations, policy_reward, policy_value, solve_forward, start_occupancies
+from .learners import batch_fit, batch_mce_irl, batch_mce_irl_damped, finite_horizon_stats, policy_stats
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration, value_iteration
 
@@ -136,18 +140,19 @@ def check_in_ball(lam_star: Tensor, radius: float) -> None:
         )
 
 
-def fisher_matrix(mdp: TabularMDP, lam: Tensor, start: Tensor | None = None) -> Tensor:
+def fisher_matrix(mdp: TabularMDP, lam: Tensor, start: Tensor | None = None, *, horizon: int | None = None) -> Tensor:
     """``(d, d)`` Jacobian ``d mu^{pi_lambda, P0} / d lambda`` (the MCE-IRL Hessian; symmetric PSD).
 
     Args:
         lam: ``(d,)`` parameters.
         start: ``(S,)`` start distribution (default the MDP's ``P0``).
+        horizon: ``None`` (infinite) or ``H``: the ``H``-step model's feature expectations.
     """
     p0 = mdp.initial if start is None else start
 
     def mu_of(l: Tensor) -> Tensor:
-        pol = soft_value_iteration(mdp, l @ mdp.features_masked.T).policy
-        return p0 @ feature_expectations(mdp, pol)
+        pol = soft_value_iteration(mdp, l @ mdp.features_masked.T, horizon=horizon).policy
+        return p0 @ feature_expectations(mdp, pol, horizon=horizon)
 
     H = torch.autograd.functional.jacobian(mu_of, lam.detach().clone())
     return 0.5 * (H + H.T)
@@ -203,20 +208,28 @@ def shaping_free_projector(mdp: TabularMDP, rel_tol: float | None = None) -> Ten
     return torch.diag(mdp.nonterminal) - U @ U.T
 
 
-def expert_policy_for(mdp: TabularMDP, true_reward: Tensor, kind: str = "soft", scale: float = 10.0) -> Tensor:
+def expert_policy_for(mdp: TabularMDP, true_reward: Tensor, kind: str = "soft", scale: float = 10.0, *,
+                      horizon: int | None = None) -> Tensor:
     """``(S, A)``: the soft-optimal policy of ``scale * true_reward`` (``"soft"``) or the hard-optimal
-    policy of ``true_reward`` (``"optimal"``); ``true_reward`` is ``(S,)`` or ``(S, A)``."""
+    policy of ``true_reward`` (``"optimal"``); ``true_reward`` is ``(S,)`` or ``(S, A)``. With
+    ``horizon=H`` the soft expert's time-indexed policy ``(H, S, A)`` (the hard one is infinite-horizon only)."""
     if kind not in EXPERTS:
         raise ValueError(f"expert.kind: unknown {kind!r}; expected one of {EXPERTS}")
     sa = true_reward.dim() == 2
     if kind == "soft":
-        return soft_value_iteration(mdp, scale * true_reward, state_action=sa).policy.detach()
+        return soft_value_iteration(mdp, scale * true_reward, state_action=sa, horizon=horizon).policy.detach()
+    if horizon is not None:
+        raise ValueError("expert.kind: 'optimal' is infinite-horizon only; expected 'soft' with a finite horizon")
     return value_iteration(mdp, true_reward, state_action=sa).policy
 
 
-def _expert_parts(mdp: TabularMDP, expert_policy: Tensor, true_reward: Tensor) -> tuple[Tensor, Tensor]:
+def _expert_parts(mdp: TabularMDP, expert_policy: Tensor, true_reward: Tensor, horizon: int | None = None
+                  ) -> tuple[Tensor, Tensor]:
     """The expert's feature expectations ``(S, d)`` and value ``(S,)`` under ``true_reward`` ``(S,)`` or
-    ``(S, A)``, in one solve."""
+    ``(S, A)``, in one solve (with ``horizon=H``: of its ``(H, S, A)`` policy's first ``H`` steps)."""
+    if horizon is not None:
+        return (feature_expectations(mdp, expert_policy, horizon=horizon),
+                policy_value(mdp, expert_policy, true_reward, state_action=true_reward.dim() == 2, horizon=horizon))
     r = policy_reward(mdp, expert_policy, true_reward, state_action=true_reward.dim() == 2)
     rhs = torch.cat([mdp.features_masked, r.unsqueeze(-1)], dim=-1)
     sol = solve_forward(mdp, expert_policy, rhs)
@@ -224,10 +237,11 @@ def _expert_parts(mdp: TabularMDP, expert_policy: Tensor, true_reward: Tensor) -
 
 
 def _linear(mdp: TabularMDP, lam_star: Tensor, expert_policy: Tensor, true_reward: Tensor, lam_true: Tensor | None,
-            projector: Tensor, radius: float) -> LinearTarget:
+            projector: Tensor, radius: float, horizon: int | None = None) -> LinearTarget:
     check_in_ball(lam_star, radius)
-    mu_e, v_e = _expert_parts(mdp, expert_policy, true_reward)
-    star = policy_stats(mdp, (lam_star @ mdp.features_masked.T).unsqueeze(0))
+    mu_e, v_e = _expert_parts(mdp, expert_policy, true_reward, horizon)
+    r_star = (lam_star @ mdp.features_masked.T).unsqueeze(0)
+    star = policy_stats(mdp, r_star) if horizon is None else finite_horizon_stats(mdp, r_star, horizon=horizon)
     return LinearTarget(expert_policy=expert_policy, mu_expert=mu_e, pi_star=star.policy[0], mu_star=star.mu[0],
                         true_reward=true_reward, expert_value=v_e, lam_star=lam_star, lam_true=lam_true,
                         projector=projector)
@@ -243,6 +257,7 @@ def make_target(
     fit_lr: float = 0.5,
     fit_iters: int = 3000,
     true_reward: Tensor | None = None,
+    horizon: int | None = None,
 ) -> LinearTarget:
     """The linear learner's target when the expert's reward is linear in the features.
 
@@ -253,6 +268,7 @@ def make_target(
         radius: Omega's radius; ``lambda*`` must lie inside (checked).
         fit_lr, fit_iters: batch MCE-IRL settings for ``expert="optimal"``.
         true_reward: ``(S,)`` evaluation reward (default ``<w, phi>``).
+        horizon: ``None`` (infinite) or ``H`` (the ``H``-step model; soft expert only).
     """
     if expert not in EXPERTS:
         raise ValueError(f"expert.kind: unknown {expert!r}; expected one of {EXPERTS}")
@@ -261,21 +277,23 @@ def make_target(
     lam_true = None
     if expert == "soft":
         lam_true = scale * weights
-        expert_policy = soft_value_iteration(mdp, lam_true @ phi.T).policy.detach()
-        P = identifiable_projector(fisher_matrix(mdp, lam_true))
+        expert_policy = soft_value_iteration(mdp, lam_true @ phi.T, horizon=horizon).policy.detach()
+        P = identifiable_projector(fisher_matrix(mdp, lam_true, horizon=horizon))
         lam_star = P @ lam_true
+    elif horizon is not None:
+        raise ValueError("expert.kind: 'optimal' is infinite-horizon only; expected 'soft' with a finite horizon")
     else:
         expert_policy = value_iteration(mdp, r_true).policy
         starts = torch.nonzero(mdp.initial > 0).squeeze(-1)
         mu_e = feature_expectations(mdp, expert_policy)[starts]
         lam_star = batch_mce_irl(mdp, mu_e, starts, weights=mdp.initial[starts], lr=fit_lr, iters=fit_iters, radius=radius)
         P = identifiable_projector(fisher_matrix(mdp, lam_star))
-    return _linear(mdp, lam_star, expert_policy, r_true, lam_true, P, radius)
+    return _linear(mdp, lam_star, expert_policy, r_true, lam_true, P, radius, horizon)
 
 
 def linear_target_for_expert(mdp: TabularMDP, expert_policy: Tensor, true_reward: Tensor, *,
                              radius: float = float("inf"), max_iter: int = 500, fit_lr: float | None = None,
-                             fit_iters: int = 3000) -> LinearTarget:
+                             fit_iters: int = 3000, horizon: int | None = None) -> LinearTarget:
     """The linear learner's target for any expert (e.g. one whose reward is not linear in ``phi``).
 
     ``lambda*`` is the batch MCE-IRL fit from 0 to the expert's exact feature expectations over
@@ -290,26 +308,28 @@ def linear_target_for_expert(mdp: TabularMDP, expert_policy: Tensor, true_reward
         ValueError: ``lambda*`` lies outside Omega (``radius``).
     """
     starts = torch.nonzero(mdp.initial > 0).squeeze(-1)
-    mu_e, _ = _expert_parts(mdp, expert_policy, true_reward)
+    mu_e, _ = _expert_parts(mdp, expert_policy, true_reward, horizon)
     if fit_lr is None:
-        lam_star = batch_mce_irl_damped(mdp, mu_e[starts], starts, weights=mdp.initial[starts], max_iter=max_iter)
+        lam_star = batch_mce_irl_damped(mdp, mu_e[starts], starts, weights=mdp.initial[starts], max_iter=max_iter,
+                                        horizon=horizon)
     else:
         lam_star = batch_mce_irl(mdp, mu_e[starts], starts, weights=mdp.initial[starts], lr=fit_lr, iters=fit_iters,
-                                 radius=radius)
+                                 radius=radius, horizon=horizon)
     eye = torch.eye(mdp.num_features, dtype=mdp.dtype, device=mdp.device)
-    return _linear(mdp, lam_star, expert_policy, true_reward, None, eye, radius)
+    return _linear(mdp, lam_star, expert_policy, true_reward, None, eye, radius, horizon)
 
 
-def linear_target_from_config(cfg: Config, world) -> LinearTarget:
-    """The linear learner's target for a world and the config's ``expert`` and ``learner.radius``."""
+def linear_target_from_config(cfg: Config, world, *, horizon: int | None = None) -> LinearTarget:
+    """The linear learner's target for a world and the config's ``expert`` and ``learner.radius``
+    (``horizon=H``: on the ``H``-step model, :func:`torch_aitl.experiment.model_horizon`)."""
     mdp, e, radius = world.mdp, cfg.expert, cfg.learner.radius
     if world.true_weights is not None:  # the expert's reward is linear in the features
         return make_target(mdp, world.true_weights, expert=e.kind, scale=e.scale, radius=radius, fit_lr=e.fit_lr,
-                           fit_iters=e.fit_iters)
+                           fit_iters=e.fit_iters, horizon=horizon)
     true_reward = world.true_reward()
-    expert = expert_policy_for(mdp, true_reward, e.kind, e.scale)
+    expert = expert_policy_for(mdp, true_reward, e.kind, e.scale, horizon=horizon)
     fit = {} if e.kind == "soft" else {"fit_lr": e.fit_lr, "fit_iters": e.fit_iters}
-    return linear_target_for_expert(mdp, expert, true_reward, radius=radius, **fit)
+    return linear_target_for_expert(mdp, expert, true_reward, radius=radius, horizon=horizon, **fit)
 
 
 def make_neural_target(mdp: TabularMDP, reward_fn, expert_policy: Tensor, true_reward: Tensor, theta_init: Tensor, *,

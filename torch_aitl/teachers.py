@@ -183,8 +183,9 @@ class Teacher:
         """Fresh expert trajectories from ``starts (N,)`` with uniforms ``u (N, H, 2)``: their feature
         counts ``(N, d)`` and, when the context asks for them, occupancies ``(N, S)`` (else ``None``)."""
         occ = self.ctx.occupancy
-        mu, demos = sample_feature_counts(self.ctx.mdp, self.ctx.target.expert_policy, starts, horizon=self.ctx.horizon,
-                                          uniforms=u, keep=occ is not None)
+        expert = self.ctx.target.expert_policy  # (S, A), or (H, S, A) on the H-step model
+        mu, demos = sample_feature_counts(self.ctx.mdp, expert, starts, horizon=self.ctx.horizon, uniforms=u,
+                                          keep=occ is not None, time_indexed=expert.dim() == 3)
         return mu, None if occ is None else occ(self.ctx.mdp, demos)
 
     def _expert_pool(self, per_start: int, *, trajectories: bool = False
@@ -213,7 +214,8 @@ class Teacher:
             b = min(P, a + rows)
             u = ctx.streams.uniform(b - a, H, 2)  # (R, b - a, H, 2): the next rows of each run's stream
             mu_c, demos = sample_feature_counts(mdp, ctx.target.expert_policy, starts[a:b].repeat(R), horizon=H,
-                                                uniforms=u.reshape(-1, H, 2), keep=trajectories or rho is not None)
+                                                uniforms=u.reshape(-1, H, 2), keep=trajectories or rho is not None,
+                                                time_indexed=ctx.target.expert_policy.dim() == 3)
             mu[:, a:b] = mu_c.reshape(R, b - a, d)
             if rho is not None:
                 rho[:, a:b] = ctx.occupancy(mdp, demos).reshape(R, b - a, -1)
