@@ -208,7 +208,7 @@ def batch_mce_irl(
     weights: Tensor | None = None,
     lam0: Tensor | None = None,
     lr: float = 0.5,
-    iters: int = 500,
+    iters: int | None = None,
     radius: float = float("inf"),
     tol: float = 0.0,
     method: str = "gradient",
@@ -233,7 +233,8 @@ def batch_mce_irl(
         starts: ``(K,)`` start state of each row of ``mu_demo``.
         weights: ``(K,)`` weights summing to 1 (default uniform).
         lam0: ``(d,)`` or ``(R, d)`` initial parameters (default 0).
-        lr: step size; iters: number of steps; radius: Omega's radius.
+        lr: step size; iters: number of steps (``None``: the method's own default, 500 for
+            ``"gradient"``); radius: Omega's radius.
         tol: stop early once every run's gradient norm is below ``tol``.
         method: the optimiser, one of :data:`BATCH_METHODS`.
         horizon: ``None`` (infinite horizon) or the number of steps ``H``.
@@ -248,7 +249,7 @@ def batch_mce_irl(
     if method not in BATCH_METHODS:
         raise ValueError(f"method: unknown {method!r}; expected one of {BATCH_METHODS}")
     if method != "gradient":
-        kw = {"weights": weights, "lam0": lam0, "max_iter": iters, "horizon": horizon}
+        kw = {"weights": weights, "lam0": lam0, "horizon": horizon, **({} if iters is None else {"max_iter": iters})}
         if tol > 0:
             kw["tol"] = tol
         fit = {"newton": batch_mce_irl_newton, "lbfgs": batch_mce_irl_lbfgs, "damped": batch_mce_irl_damped}[method]
@@ -266,6 +267,7 @@ def batch_mce_irl(
     lam = torch.zeros(mu_demo.shape[:-2] + (d,), dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.clone()
     target = (w[:, None] * mu_demo).sum(-2)
     solve = LinearWarmStart(mdp) if horizon is None else None  # each step's soft VI starts from the previous one's
+    iters = 500 if iters is None else iters
     for it in range(iters):
         _check_params(lam, it, "batch_mce_irl")
         mu = solve(lam).mu if solve is not None else _horizon_mu(mdp, lam, horizon)[1]
@@ -1076,13 +1078,10 @@ def pretrain_linear(mdp: TabularMDP, target, starts: Tensor, *, runs: int, metho
     def fit(mu: Tensor) -> Tensor:  # (K, d) or (R, K, N, d) -> (d,) or (R, d)
         if mu.dim() == 4:
             mu = mu.mean(2)
-        if method == "gradient":
-            return batch_mce_irl(mdp, mu, starts, lr=lr, iters=iters, radius=radius, horizon=model_horizon)
-        if method == "newton":  # every run at once
-            return project_ball(batch_mce_irl_newton(mdp, mu, starts, horizon=model_horizon), radius)
-        if mu.dim() == 3:  # set-up only: one L-BFGS fit per run
-            return torch.stack([fit(m) for m in mu])
-        return project_ball(batch_mce_irl_lbfgs(mdp, mu, starts, horizon=model_horizon), radius)
+        # learner.init.iters is the gradient method's step count; Newton and L-BFGS run to
+        # convergence within their own budgets. Newton fits every run at once, L-BFGS one per run.
+        return batch_mce_irl(mdp, mu, starts, method=method, lr=lr, iters=iters if method == "gradient" else None,
+                             radius=radius, horizon=model_horizon)
 
     return pretrain(fit, lambda: target.mu_expert[starts],
                     lambda: expert_samples(mdp, target.expert_policy, starts, discounted_feature_counts, runs=runs,
