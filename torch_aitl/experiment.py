@@ -323,7 +323,7 @@ def model_horizon(c: Config, world: World) -> int | None:
         ConfigError: naming the key, for what the ``H``-step model does not cover (a reward network,
             rollout feedback, the curriculum teacher, the hard expert).
     """
-    from .config import _fail
+    from .checks import fail
 
     h = c.learner.horizon
     H = None if h == "infinite" else int(world.horizon) if h == "finite" else getattr(world, "finite_horizon", None)
@@ -331,13 +331,13 @@ def model_horizon(c: Config, world: World) -> int | None:
         return None
     why = f"with the {H}-step model (learner.horizon={h}; learner.horizon=infinite for the infinite-horizon one)"
     if c.reward.neural:
-        _fail("reward.name", c.reward.name, f"linear {why}")
+        fail("reward.name", c.reward.name, f"linear {why}")
     if getattr(c.teacher, "feedback", "omniscient") != "omniscient":
-        _fail("teacher.feedback", c.teacher.feedback, f"'omniscient' {why}")
+        fail("teacher.feedback", c.teacher.feedback, f"'omniscient' {why}")
     if c.teacher.name == "curriculum":
-        _fail("teacher.name", c.teacher.name, f"one of assistive, agnostic, synthetic, blackbox {why}")
+        fail("teacher.name", c.teacher.name, f"one of assistive, agnostic, synthetic, blackbox {why}")
     if c.expert.kind != "soft":
-        _fail("expert.kind", c.expert.kind, f"'soft' {why}")
+        fail("expert.kind", c.expert.kind, f"'soft' {why}")
     return H
 
 
@@ -348,7 +348,7 @@ def _world_key(c: Config) -> tuple:
 def build_world(cfg: Any, *, shared: dict | None = None) -> World:
     """The world of ``cfg``, the first thing :func:`build_experiment` builds (with ``shared``, the
     cache both take: built once per ``env`` section), e.g. to size a run up front
-    (:func:`torch_aitl.app.runner.check_memory`) before the target and the teacher's pools exist."""
+    (:func:`torch_aitl.app.resources.check_memory`) before the target and the teacher's pools exist."""
     c = load_config(cfg)
     return _memo(shared, _world_key(c), lambda: make_world(c.env, dtype=c.torch_dtype, device=c.device))
 

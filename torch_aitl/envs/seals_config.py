@@ -1,7 +1,7 @@
 """``env=seals env.id=seals/CliffWorld7x4-v0``: a seals tabular environment as a world of the command line.
 
 The config schema of :func:`~torch_aitl.envs.seals_env.seals_world`, registered with
-:func:`torch_aitl.config.register_env` when :mod:`torch_aitl.config` is imported. Selecting it
+:func:`torch_aitl.config.register_env` when :mod:`torch_aitl.envs` is imported. Selecting it
 sets what ``env=npz`` / ``env=gym`` set (:data:`~torch_aitl.envs.tabular_config.TABULAR_IMPLIED`).
 The environment is made when the config is checked, so that a missing seals, an unknown id or an
 environment without tables is a one-line error before anything is computed.
@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from ..config import IMPLIED, ConfigError, EnvConfig, _fail, integer, number, opt, optional, register_env
+from ..checks import ConfigError, fail, integer, number, opt, optional
+from ..config import IMPLIED, EnvConfig, register_env
 from .tabular_config import TABULAR_IMPLIED, _check_tasks, _max_norm, _path, _tasks, required
 
 __all__ = ["SealsEnvConfig"]
@@ -52,9 +53,9 @@ class SealsEnvConfig(EnvConfig):
             raise ConfigError(SEALS_HINT) from None
         except Exception as err:  # gymnasium raises its own error types for unknown ids
             msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-            _fail("env.id", self.id, f"a registered seals tabular environment id, e.g. seals/CliffWorld7x4-v0 ({msg})")
+            fail("env.id", self.id, f"a registered seals tabular environment id, e.g. seals/CliffWorld7x4-v0 ({msg})")
         if not hasattr(env.unwrapped, "transition_matrix"):
-            _fail("env.id", self.id, "a seals tabular environment (one with a transition_matrix: seals/CliffWorld7x4-v0, "
+            fail("env.id", self.id, "a seals tabular environment (one with a transition_matrix: seals/CliffWorld7x4-v0, "
                   "seals/Random-v0, seals/Branching-v0, ...)")
         self.__dict__["_made"] = env
         return env
@@ -67,9 +68,9 @@ class SealsEnvConfig(EnvConfig):
             try:
                 cached = np.load(self.features, allow_pickle=False)
             except (OSError, ValueError) as err:
-                _fail("env.features", self.features, f"a readable .npy of shape (S, d) ({type(err).__name__}: {err})")
+                fail("env.features", self.features, f"a readable .npy of shape (S, d) ({type(err).__name__}: {err})")
             if not isinstance(cached, np.ndarray) or cached.ndim != 2 or not np.issubdtype(cached.dtype, np.number):
-                _fail("env.features", self.features, "a numeric .npy array of shape (S, d)")
+                fail("env.features", self.features, "a numeric .npy array of shape (S, d)")
             self.__dict__["_phi"] = cached
         return cached
 
@@ -87,12 +88,12 @@ class SealsEnvConfig(EnvConfig):
         S = self._num_states()
         phi = self._features()
         if phi is not None and phi.shape[0] != S:
-            _fail("env.features", self.features, f"an (S, d) array with S = {S} (the states of {self.id})")
+            fail("env.features", self.features, f"an (S, d) array with S = {S} (the states of {self.id})")
         _check_tasks(self.tasks, S)
         unwrapped = self._env().unwrapped
         if self.horizon is None and getattr(unwrapped, "horizon", None) is None and \
                 getattr(self._env().spec, "max_episode_steps", None) is None:
-            _fail("env.horizon", None, f"a number of steps ({self.id} has no horizon of its own)")
+            fail("env.horizon", None, f"a number of steps ({self.id} has no horizon of its own)")
 
     def num_tasks(self) -> int:
         if self.tasks is not None:
