@@ -48,6 +48,7 @@ EXPERTS = ("soft", "optimal")
 INIT_METHODS = ("newton", "lbfgs", "gradient")
 OPTIMIZERS = ("sgd", "adam")
 FIT_OPTIMIZERS = ("lbfgs", "adam", "sgd")
+LEARNER_HORIZONS = ("auto", "finite", "infinite")
 
 
 # ------------------------------------------------------------------------------------- schemas
@@ -228,6 +229,9 @@ class LearnerConfig:
     schedule: str = opt("constant", one_of(SCHEDULES), "constant | inv_sqrt (eta / sqrt(t)) | inv_t (eta / t)")
     radius: float = opt(31.6227766, number(0, lo_open=True, what="a positive finite radius r of Omega"),
                         "r, Omega = {||lambda||_2 <= r}; about 10 sqrt(d) for the car world's d = 10")
+    horizon: str = opt("auto", one_of(LEARNER_HORIZONS),
+                       "auto: the world's own model (finite-horizon on seals' environments, else infinite) | "
+                       "finite: soft VI over env.horizon steps (time-indexed policies) | infinite")
     init: InitConfig = field(default_factory=InitConfig)
 
 
@@ -633,8 +637,8 @@ def _check_scales(c: Config) -> None:
 
     eps, big = torch.finfo(c.torch_dtype).eps, torch.finfo(c.torch_dtype).max
     gamma = c.env.discount()
-    if gamma is None:
-        return
+    if gamma is None or gamma >= 1.0:
+        return  # undiscounted: only finite-horizon sums, bounded by the horizon, are planned
     horizon = 1.0 / (1.0 - gamma)
     limit = 1.0 / eps
     phi = c.env.max_feature_norm()
