@@ -159,18 +159,28 @@ def _cyclic_world(S=40, seed=0):
 
 def _counting_soft_vi(monkeypatch):
     """Record the Bellman backups of every soft VI the learners run."""
+    return _recording_soft_vi(monkeypatch, lambda out: out.iterations)
+
+
+def _recording_soft_vi(monkeypatch, what):
+    """Record ``what(result)`` of every soft VI the learners run."""
     import torch_aitl.learners as learners
 
-    backups = []
+    seen = []
     solve = learners.soft_value_iteration
 
     def counted(*args, **kwargs):
         out = solve(*args, **kwargs)
-        backups.append(out.iterations)
+        seen.append(what(out))
         return out
 
     monkeypatch.setattr(learners, "soft_value_iteration", counted)
-    return backups
+    return seen
+
+
+def _factorisations(out, runs):
+    """Matrices ``I - gamma P_pi`` a soft VI factorised: a batched Newton step factorises every run's."""
+    return out.factorisations if out.factorisations is not None else out.newton_steps * runs
 
 
 def _choices(mdp, steps, R, seed=1):
@@ -179,26 +189,28 @@ def _choices(mdp, steps, R, seed=1):
             for _ in range(steps)]
 
 
-def test_warm_started_learner_equals_cold_started_within_tolerance_in_fewer_backups(monkeypatch):
-    """Each refresh starts soft VI from the last values extrapolated by mu (dV/dlambda): the same
-    policies and feature expectations as solving from scratch, to the solver's tolerance, and
-    fewer backups in all."""
+def test_warm_started_learner_equals_cold_started_within_tolerance_in_fewer_factorisations(monkeypatch):
+    """Each refresh starts soft VI from the last values extrapolated by mu (dV/dlambda) and reuses
+    the last refresh's factorisations: the same policies and feature expectations as solving from
+    scratch, to the solver's tolerance, with far fewer factorisations of ``I - gamma P_pi``."""
     mdp, r_eval = _cyclic_world()
-    backups = _counting_soft_vi(monkeypatch)
-    learner = SequentialMCEIRL(mdp, torch.zeros(3, 4), eta=0.05, eval_reward=r_eval)
-    warm_backups = cold_backups = 0
-    for starts, mu_xi in _choices(mdp, 12, 3):
-        backups.clear()
+    R = 3
+    made = _recording_soft_vi(monkeypatch, lambda out: _factorisations(out, R))
+    learner = SequentialMCEIRL(mdp, torch.zeros(R, 4), eta=0.05, eval_reward=r_eval)
+    warm_made = cold_made = 0
+    for starts, mu_xi in _choices(mdp, 12, R):
+        made.clear()
         learner.step(starts, mu_xi)
-        warm_backups += sum(backups)
-        backups.clear()
+        assert learner.stats.factors is not None and len(made) == 1
+        warm_made += sum(made)
+        made.clear()
         cold = policy_stats(mdp, learner.reward(), r_eval)
-        cold_backups += sum(backups)
+        cold_made += sum(made)
         torch.testing.assert_close(learner.stats.policy, cold.policy, rtol=0, atol=1e-10)
         torch.testing.assert_close(learner.stats.mu, cold.mu, rtol=1e-9, atol=0)
         torch.testing.assert_close(learner.stats.value, cold.value, rtol=1e-9, atol=0)
         torch.testing.assert_close(learner.stats.V, cold.V, rtol=1e-11, atol=0)
-    assert warm_backups < cold_backups / 2, (warm_backups, cold_backups)
+    assert warm_made < cold_made / 2, (warm_made, cold_made)
 
 
 def test_a_resumed_cyclic_learner_continues_bit_for_bit(tmp_path, monkeypatch):

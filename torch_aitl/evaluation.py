@@ -31,6 +31,7 @@ depth (``O(S A K)`` work in all, :mod:`torch_aitl.layers`).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -41,7 +42,7 @@ from .linsolve import ConvergenceError, policy_solve
 from .linsolve import report as _report
 
 __all__ = [
-    "ConvergenceError", "METHODS", "choose_method", "default_tol", "krylov_tol", "solve_forward", "solve_transposed",
+    "ConvergenceError", "METHODS", "choose_method", "SolverPlan", "solver_plan", "default_tol", "krylov_tol", "solve_forward", "solve_transposed",
     "feature_expectations", "policy_reward", "policy_value", "state_occupancies", "occupancy_from",
     "finite_horizon_occupancy",
 ]
@@ -86,6 +87,56 @@ def choose_method(mdp: TabularMDP, method: str = "auto") -> str:
     if mdp.device.type == "cpu" and S <= AUTO_SPLU_STATES:
         return "splu"
     return "gmres"
+
+
+#: Memory that the factorisations kept across a learner's refreshes may take (``72 S^1.2`` bytes
+#: per run for a sparse one, the fill of a 2D grid's; ``8 S^2`` for a dense one).
+KEEP_BYTES = 2**30
+
+
+@dataclass(frozen=True)
+class SolverPlan:
+    """How the statistics of policies on one MDP are solved (:func:`solver_plan`).
+
+    Attributes:
+        soft: ``"layered"`` (bounded depth: exact sweeps, no stopping test) or ``"newton"`` (soft
+            policy iteration, :func:`torch_aitl.planning.soft_value_iteration`).
+        fused: whether soft VI and the evaluation run as one layered pass
+            (:func:`torch_aitl.layers.soft_evaluate`; the car world).
+        linear: the policy-evaluation solver, as :func:`choose_method` names it.
+        newton_linear: the linear solver of soft policy iteration's Newton steps (never the
+            Neumann series, which inside Newton would be value iteration again).
+        keep: ``"dense"`` or ``"splu"``: a solver whose factorisations are kept across solves of
+            nearby policies (:class:`~torch_aitl.linsolve.KeptFactors`), or ``None``.
+    """
+
+    soft: str
+    fused: bool
+    linear: str
+    newton_linear: str
+    keep: str | None
+
+
+def solver_plan(mdp: TabularMDP, *, method: str = "auto", batch: int = 1, state_reward: bool = True) -> SolverPlan:
+    """The one place that decides how policies' statistics are solved on ``mdp``, from its structure
+    (depth, form, size), the device, the batch of ``batch`` policies and the reward's form
+    (measurements: docs/solvers.md, *The solver policy*).
+
+    * bounded depth: layered sweeps, fused with the evaluation for a state reward on a layered
+      sparse MDP;
+    * cycles: soft policy iteration; the linear solver by :func:`choose_method` (``method``);
+      factorisations kept across refreshes (:class:`~torch_aitl.linsolve.KeptFactors`: a
+      warm-started Newton iteration's steps then cost triangular solves) when the solver factorises
+      (``"dense"`` or ``"splu"``) and ``batch`` of them fit in :data:`KEEP_BYTES`.
+    """
+    linear = choose_method(mdp, method)
+    if mdp.depth is not None:
+        return SolverPlan("layered", state_reward and layers.supports(mdp), linear, "gmres" if linear == "iterative"
+                          else linear, None)
+    S = mdp.num_states
+    per_run = 8 * S * S if linear == "dense" else 72 * S ** 1.2
+    keep = linear if linear in ("dense", "splu") and batch * per_run <= KEEP_BYTES else None
+    return SolverPlan("newton", False, linear, "gmres" if linear == "iterative" else linear, keep)
 
 
 def krylov_tol(dtype: torch.dtype) -> float:

@@ -27,8 +27,9 @@ import torch
 
 from .config import FIT_OPTIMIZERS, INIT_METHODS, OPTIMIZERS, SCHEDULES
 from .demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
-from .evaluation import occupancy_from, policy_reward, solve_forward
+from .evaluation import occupancy_from, policy_reward, solve_forward, solver_plan
 from .layers import soft_evaluate
+from .linsolve import KeptFactors
 from .layers import supports as supports_fused
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration
@@ -79,50 +80,81 @@ class PolicyStats:
         V: ``(R, S)`` the soft values the policy came from, on an MDP with cycles (the warm start of
             the next solve for a nearby reward: ``policy_stats(..., init=V)``); ``None`` where the
             solve is exact and needs none (bounded depth).
+        factors: on an MDP with cycles whose solver factorises (:func:`~torch_aitl.evaluation.solver_plan`),
+            the kept factorisations (:class:`~torch_aitl.linsolve.KeptFactors`, one per run) that the
+            next solve for a nearby reward reuses (``policy_stats(..., prev=stats)``); else ``None``.
     """
 
     policy: Tensor
     mu: Tensor
     value: Tensor | None
     V: Tensor | None = None
+    factors: KeptFactors | None = None
+
+    def solution(self) -> Tensor:
+        """``(R, S, d [+1])``: ``mu`` with the value as a last column (if any), as one solve gives them."""
+        return self.mu if self.value is None else torch.cat([self.mu, self.value.unsqueeze(-1)], dim=-1)
+
+    def rows(self, lo: int, hi: int) -> "PolicyStats":
+        """The statistics of runs ``lo .. hi - 1``."""
+        return PolicyStats(self.policy[lo:hi], self.mu[lo:hi], None if self.value is None else self.value[lo:hi],
+                           None if self.V is None else self.V[lo:hi],
+                           None if self.factors is None else self.factors.rows(lo, hi))
 
 
 def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = None, *,
-                 init: Tensor | None = None) -> PolicyStats:
+                 init: Tensor | None = None, prev: PolicyStats | None = None) -> PolicyStats:
     """Soft VI on ``reward (R, S)``, then ``mu`` (and the value under ``eval_reward``) in one solve.
 
     ``eval_reward`` is ``(S,)``, or ``(S, A)`` for a reward paid on state-action pairs (its
-    per-state expectation then depends on each run's policy). On a sparse MDP of bounded depth
-    (the car world) with a state reward both run as one fused pass
-    (:func:`torch_aitl.layers.soft_evaluate`); otherwise ``soft_value_iteration`` then ``solve_forward``.
-    The results are constants either way (no autograd graph).
+    per-state expectation then depends on each run's policy). How it is solved is
+    :func:`~torch_aitl.evaluation.solver_plan`'s: on a sparse MDP of bounded depth (the car world)
+    with a state reward both run as one fused pass (:func:`torch_aitl.layers.soft_evaluate`);
+    otherwise ``soft_value_iteration`` then one solve for ``mu`` and the value. Where the plan
+    keeps factorisations, that solve factorises the final policy's ``I - gamma P_pi`` and the
+    factorisations are returned (``factors``). The results are constants either way (no autograd graph).
 
     ``init``: ``(R, S)`` soft values to start soft VI from on an MDP with cycles, e.g. the ``V`` of
-    the previous call for a nearby reward (Newton then needs one or two steps instead of about 16).
-    The result is the same fixed point to soft VI's tolerance; a ``V`` that already solves
-    ``reward`` to tolerance is returned unchanged, so re-solving from a saved ``V`` reproduces the
-    saved statistics exactly. Ignored (``None`` or a shape other than ``V``'s) where the solve is exact.
+    the previous call for a nearby reward, extrapolated. ``prev``: that call's statistics: with
+    ``init``, its kept factorisations then carry Newton's linear solves (``soft_value_iteration``'s
+    ``factors``; they are updated in place). The result is the same fixed point to soft VI's
+    tolerance; a ``V`` that already solves ``reward`` to tolerance is returned unchanged, and the
+    final factorisation and ``mu`` are then the same numbers whatever ``prev`` was (each call ends
+    by factorising its final policy), so re-solving from a saved ``V`` reproduces the saved
+    statistics exactly. Ignored (``None`` or a shape other than ``V``'s) where the solve is exact.
     """
     rhs = mdp.features_masked
     state_action = eval_reward is not None and eval_reward.dim() == 2
     if eval_reward is not None and not state_action:
         rhs = torch.cat([rhs, (eval_reward * mdp.nonterminal).unsqueeze(-1).to(rhs.dtype)], dim=-1).detach()
-    if (not state_action and supports_fused(mdp) and isinstance(reward, Tensor) and reward.dtype == mdp.dtype
-            and reward.device == mdp.device):
+    batched = isinstance(reward, Tensor) and reward.dim() == 2
+    plan = solver_plan(mdp, batch=reward.shape[0] if batched else 1, state_reward=not state_action)
+    if (plan.fused and isinstance(reward, Tensor) and reward.dtype == mdp.dtype and reward.device == mdp.device):
         policy, sol = soft_evaluate(mdp, reward.detach(), rhs)
-        V = None
+        V = factors = None
     else:
         cyclic = mdp.depth is None
         if init is not None and (not cyclic or tuple(init.shape) != tuple(reward.shape)):
             init = None
-        sv = soft_value_iteration(mdp, reward, init=init)
+        factors = None
+        if (init is not None and prev is not None and prev.factors is not None and batched
+                and prev.factors.runs == reward.shape[0] and prev.factors.method == plan.keep):
+            factors = prev.factors
+        sv = soft_value_iteration(mdp, reward, init=init, factors=factors)
         policy, V = sv.policy.detach(), (sv.V.detach() if cyclic else None)
         if state_action:
             r_pi = policy_reward(mdp, policy, eval_reward.detach(), state_action=True)  # (R, S)
             rhs = torch.cat([rhs.expand(*r_pi.shape, rhs.shape[-1]), r_pi.unsqueeze(-1)], dim=-1)
-        sol = solve_forward(mdp, policy, rhs)  # (R, S, d [+1])
+        if factors is not None:  # the final policy's factorisation: mu exactly, and the next solve's
+            factors.refactor(None, policy)
+            sol = factors.solve(None, rhs.expand(*policy.shape[:-1], rhs.shape[-1]).contiguous())
+        elif cyclic and plan.keep is not None and batched:
+            factors = KeptFactors(mdp, plan.keep, policy)  # the final policy's: exact, and kept
+            sol = factors.solve(None, rhs.expand(*policy.shape[:-1], rhs.shape[-1]).contiguous())
+        else:
+            sol = solve_forward(mdp, policy, rhs)  # (R, S, d [+1])
     d = mdp.num_features
-    return PolicyStats(policy, sol[..., :d], sol[..., d] if eval_reward is not None else None, V)
+    return PolicyStats(policy, sol[..., :d], sol[..., d] if eval_reward is not None else None, V, factors)
 
 
 def extrapolate_values(stats: PolicyStats, step: Tensor) -> Tensor:
@@ -155,7 +187,7 @@ class LinearWarmStart:
 
     def __call__(self, lam: Tensor) -> PolicyStats:
         """:func:`policy_stats` of ``lam (R, d)``, warm-started; remembered for the next call."""
-        stats = policy_stats(self.mdp, lam @ self.mdp.features_masked.T, init=self.guess(lam))
+        stats = policy_stats(self.mdp, lam @ self.mdp.features_masked.T, init=self.guess(lam), prev=self.stats)
         self.lam, self.stats = lam.clone(), stats
         return stats
 
@@ -286,9 +318,11 @@ class Learner(ABC):
 
     def refresh(self, init: Tensor | None = None) -> None:
         """Recompute :attr:`stats` for the current parameters, soft VI warm-started from ``init``
-        (default :meth:`warm_start`)."""
+        (default :meth:`warm_start`) and reusing what the last refresh kept (its factorisations and
+        ``mu``, :func:`policy_stats`'s ``prev``)."""
         self.set_stats(policy_stats(self.mdp, self.reward(), self.eval_reward,
-                                    init=self.warm_start() if init is None else init))
+                                    init=self.warm_start() if init is None else init,
+                                    prev=getattr(self, "stats", None)))
 
     def set_stats(self, stats: PolicyStats) -> None:
         """Take ``stats`` as those of the current parameters (remembered for :meth:`warm_start`)."""
@@ -302,8 +336,10 @@ class Learner(ABC):
 
         By default :attr:`stats`' own ``V``; a learner may extrapolate (:class:`SequentialMCEIRL`).
         ``V`` travels in :meth:`state_dict` (``"V"``) and :meth:`load_state_dict` re-solves from it:
-        the saved values solve the saved parameters to tolerance, so they come back unchanged and a
-        resumed run continues from the very numbers an uninterrupted one has.
+        the saved values solve the saved parameters to tolerance, so they come back unchanged, and
+        with them the policy, ``mu`` and the kept factorisations (those of that policy: each refresh
+        ends by factorising its final policy, :func:`policy_stats`), so a resumed run continues from
+        the very numbers an uninterrupted one has.
         """
         stats = getattr(self, "stats", None)
         if stats is None or stats.V is None:
@@ -543,16 +579,25 @@ def refresh_together(learners, groups: list[list[int]] | None = None) -> list[Po
         rewards = torch.cat([learners[i].reward() for i in g])
         warm = [learners[i].warm_start() for i in g]
         init = None if any(v is None for v in warm) else torch.cat(warm)
-        stats = policy_stats(first.mdp, rewards, first.eval_reward, init=init)
+        stats = policy_stats(first.mdp, rewards, first.eval_reward, init=init,
+                             prev=_cat_stats([getattr(learners[i], "stats", None) for i in g]))
         lo = 0
         for i in g:
             hi = lo + learners[i].params.shape[0]
-            learners[i].set_stats(PolicyStats(stats.policy[lo:hi], stats.mu[lo:hi],
-                                              None if stats.value is None else stats.value[lo:hi],
-                                              None if stats.V is None else stats.V[lo:hi]))
+            learners[i].set_stats(stats.rows(lo, hi))
             lo = hi
         out.append(stats)
     return out
+
+
+def _cat_stats(parts: list[PolicyStats | None]) -> PolicyStats | None:
+    """Several learners' statistics as one batch (for :func:`policy_stats`'s ``prev``), or ``None``
+    when one of them has none to reuse."""
+    if any(p is None or p.V is None or p.factors is None for p in parts):
+        return None
+    value = None if any(p.value is None for p in parts) else torch.cat([p.value for p in parts])
+    return PolicyStats(torch.cat([p.policy for p in parts]), torch.cat([p.mu for p in parts]), value,
+                       torch.cat([p.V for p in parts]), KeptFactors.cat([p.factors for p in parts]))
 
 
 def mce_log_likelihood(mdp: TabularMDP, lam: Tensor, mu_demo: Tensor, starts: Tensor, weights: Tensor, *,

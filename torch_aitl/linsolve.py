@@ -34,7 +34,8 @@ import torch
 
 from .mdp import TabularMDP, Tensor
 
-__all__ = ["ConvergenceError", "report", "default_sweeps", "Pattern", "pattern", "policy_matrix_values", "apply", "gmres", "splu", "policy_solve"]
+__all__ = ["ConvergenceError", "report", "default_sweeps", "Pattern", "pattern", "policy_matrix_values", "apply", "gmres", "splu", "policy_solve",
+           "KeptFactors", "CHORD_STEPS", "refactor_pays"]
 
 #: Default restart length of :func:`gmres` (Krylov vectors kept per column).
 RESTART = 40
@@ -620,3 +621,117 @@ def policy_solve(
     return _PolicySolve.apply(policy, rhs.contiguous(), mdp, transposed, method, float(tol), int(max_iter), x0,
                               on_nonconvergence)
 
+
+
+class KeptFactors:
+    """Factorisations of ``A_r = I - gamma P_pi_r`` for ``R`` policies (one per run), kept so that the
+    systems of nearby policies are solved with them: exactly for the policy factorised, and as the
+    preconditioner of a nearby one (:func:`torch_aitl.planning.soft_value_iteration`'s ``factors``).
+
+    ``method``: ``"dense"`` (``torch.linalg.lu_factor``, ``(R, S, S)`` factors) or ``"splu"`` (one
+    SuperLU factorisation per run, CPU; the order of :func:`splu`'s factorisations). The policies
+    factorised are kept (:attr:`policy`, ``(R, S, A)``): factorising them again gives the same
+    numbers, so a checkpoint carries them and not the factors.
+    """
+
+    METHODS = ("dense", "splu")
+
+    def __init__(self, mdp: TabularMDP, method: str, policy: Tensor):
+        if method not in self.METHODS:
+            raise ValueError(f"method: expected one of {self.METHODS} for kept factorisations, got {method!r}")
+        if policy.dim() != 3 or tuple(policy.shape[1:]) != (mdp.num_states, mdp.num_actions):
+            raise ValueError(f"policy: expected (R, S, A) with (S, A) = ({mdp.num_states}, {mdp.num_actions}), "
+                             f"got {tuple(policy.shape)}")
+        self.mdp, self.method = mdp, method
+        self.lu = None if method == "dense" else [None] * policy.shape[0]
+        self.refactor(None, policy)
+
+    @property
+    def runs(self) -> int:
+        return self.policy.shape[0]
+
+    def refactor(self, idx: Tensor | None, policy: Tensor) -> None:
+        """Factorise ``I - gamma P_pi`` afresh for the runs ``idx (n,)`` (``None``: all) at ``policy (n, S, A)``."""
+        mdp = self.mdp
+        policy = policy.detach()
+        if idx is None:
+            self.policy = policy.clone()
+        else:
+            self.policy[idx] = policy
+        if self.method == "dense":
+            eye = torch.eye(mdp.num_states, dtype=policy.dtype, device=policy.device)
+            lu, piv = torch.linalg.lu_factor(eye - mdp.gamma * mdp.policy_matrix(policy))
+            if idx is None:
+                self.lu, self.piv = lu, piv
+            else:
+                self.lu[idx], self.piv[idx] = lu, piv
+            return
+        import scipy.sparse.linalg as spla
+
+        asm = _assembly(mdp, pattern(mdp))
+        data = asm.data(policy_matrix_values(mdp, policy).to(torch.float64).cpu().numpy(), mdp.gamma)
+        rows = range(self.runs) if idx is None else idx.tolist()
+        for k, i in enumerate(rows):
+            self.lu[i] = _factor(mdp, spla, asm, data[k])
+
+    def solve(self, idx: Tensor | None, B: Tensor) -> Tensor:
+        """``A_r^{-1} B_r`` with each run's kept factorisation, for the runs ``idx (n,)`` (``None``: all)
+        and ``B (n, S, C)``. Returns ``(n, S, C)``."""
+        if self.method == "dense":
+            if idx is None or idx.numel() == self.runs:
+                return torch.linalg.lu_solve(self.lu, self.piv, B)
+            if 4 * idx.numel() <= self.runs:  # a few runs: gather their factors
+                return torch.linalg.lu_solve(self.lu[idx].transpose(-1, -2).contiguous().transpose(-1, -2),
+                                             self.piv[idx], B)
+            # Many: solving every run is cheaper than gathering their factors (a copy of each).
+            full = B.new_zeros(self.runs, *B.shape[1:])
+            full[idx] = B
+            return torch.linalg.lu_solve(self.lu, self.piv, full)[idx]
+        b = B.detach().to(torch.float64).cpu().numpy()
+        rows = range(self.runs) if idx is None else idx.tolist()
+        out = np.stack([self.lu[i].solve(np.asfortranarray(b[k])) for k, i in enumerate(rows)])
+        return torch.from_numpy(out).to(dtype=B.dtype, device=B.device)
+
+    def rows(self, lo: int, hi: int) -> "KeptFactors":
+        """The factorisations of runs ``lo .. hi - 1`` (dense: views of this one's)."""
+        out = object.__new__(KeptFactors)
+        out.mdp, out.method, out.policy = self.mdp, self.method, self.policy[lo:hi]
+        if self.method == "dense":
+            out.lu, out.piv = self.lu[lo:hi], self.piv[lo:hi]
+        else:
+            out.lu = self.lu[lo:hi]
+        return out
+
+    @staticmethod
+    def cat(parts: list["KeptFactors"]) -> "KeptFactors":
+        """The factorisations of several groups of runs, in order (one object for a batched solve)."""
+        if len(parts) == 1:
+            return parts[0]
+        first = parts[0]
+        if any(p.method != first.method or p.mdp is not first.mdp for p in parts):
+            raise ValueError("KeptFactors.cat: expected parts of one MDP and method")
+        out = object.__new__(KeptFactors)
+        out.mdp, out.method = first.mdp, first.method
+        out.policy = torch.cat([p.policy for p in parts])
+        if first.method == "dense":
+            out.lu, out.piv = torch.cat([p.lu for p in parts]), torch.cat([p.piv for p in parts])
+        else:
+            out.lu = [f for p in parts for f in p.lu]
+        return out
+
+
+#: Chord steps (one backup and one pair of triangular solves each) that a run of
+#: :func:`torch_aitl.planning.soft_value_iteration` with kept ``factors`` may be predicted to
+#: need before it is factorised afresh (then a few Newton steps end it): the steps run in lockstep
+#: over the batch, each with a fixed overhead, so a slow run holds up every other (measured,
+#: docs/solvers.md, *The solver policy*).
+CHORD_STEPS = 6
+
+
+def refactor_pays(res: Tensor, prev: Tensor, target: float) -> Tensor:
+    """``(B,)`` bool: the runs of a chord iteration whose residual, gone from ``prev (B,)`` to
+    ``res (B,)`` in one step, rose or is predicted to need more than :data:`CHORD_STEPS` further
+    steps at that rate to reach ``target``: a fresh factorisation (Newton) is then cheaper."""
+    rate = res / prev
+    steps = torch.log(torch.as_tensor(target, dtype=res.dtype) / res) / torch.log(rate.clamp_max(1 - 1e-12))
+    return ~(rate < 1) | (steps.clamp_min(0) > CHORD_STEPS)

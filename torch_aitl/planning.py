@@ -49,6 +49,7 @@ from .evaluation import (
     _report,
     choose_method,
     default_tol,
+    solver_plan,
     krylov_tol,
     solve_forward,
     solve_transposed,
@@ -71,6 +72,7 @@ class SoftVIResult:
         iterations: number of Bellman backups run.
         newton_steps: Newton steps (linear solves) of soft policy iteration; 0 for value
             iteration and the exact paths (bounded depth, ``horizon``).
+        factorisations: with kept ``factors``, the runs factorised afresh; else ``None``.
     """
 
     V: Tensor
@@ -79,6 +81,7 @@ class SoftVIResult:
     log_policy: Tensor
     iterations: int
     newton_steps: int = 0
+    factorisations: int | None = None
 
 
 def _state_action_reward(mdp: TabularMDP, reward: Tensor, state_action: bool) -> Tensor:
@@ -289,9 +292,7 @@ def _soft_policy_iteration(
     always takes at least one Newton step, whose derivative is the implicit one up to ``O(|F|)``
     (``J`` is the exact Jacobian at the iterate, so the step's derivative in ``V`` vanishes).
     """
-    linear = choose_method(mdp, linear_method)
-    if linear == "iterative":  # a Neumann series inside Newton would be value iteration again
-        linear = "gmres"
+    linear = solver_plan(mdp, method=linear_method).newton_linear
     backup = _Backups(mdp, r_sa)
     B = math.prod(r_sa.shape[:-2])
     if init is not None:
@@ -352,6 +353,58 @@ def _soft_policy_iteration(
         on_nonconvergence,
     )
     return backup.from_state_major(V), backups, step
+
+
+#: Steps allowed to the kept-factorisation Newton iteration (:func:`_kept_newton`) before it gives up.
+MAX_KEPT_STEPS = 100
+
+
+def _kept_newton(mdp: TabularMDP, r_sa: Tensor, init: Tensor, factors, tol: float, on_nonconvergence: str
+                 ) -> tuple[Tensor, int, int]:
+    """Newton's method on ``B(V) = V`` from ``init (..., S)`` whose linear solves use ``factors``
+    (:class:`~torch_aitl.linsolve.KeptFactors`, one per run), every run on its own: ``V (..., S)``,
+    the backups run and the runs factorised afresh.
+
+    Each step is ``V += K^{-1} F(V)`` with the run's kept factorisation ``K`` of
+    ``I - gamma P_pi'`` for some earlier policy ``pi'`` (a chord step: one backup and one pair of
+    triangular solves). While ``pi'`` is close to the current policy that contracts like
+    ``|pi - pi'|``; a run whose residual rose, or whose rate predicts more than
+    :data:`~torch_aitl.linsolve.CHORD_STEPS` further steps (:func:`~torch_aitl.linsolve.refactor_pays`),
+    is factorised afresh at its current policy (``factors`` are updated in place), so its next
+    step is an exact Newton step: far from the fixed point every step refactorises (soft policy
+    iteration, convergent from anywhere), near it the kept factorisation carries on. No
+    value-iteration sweeps: the start is close. A run that has converged takes no more steps.
+
+    A run stops once its residual ``max |B(V) - V| / max(1, max |V|)`` is below ``tol * 1e-2``, or
+    below ``tol`` when a step no longer halves it (the rounding floor): tighter than
+    :func:`_soft_policy_iteration`'s test, because chord steps end linearly, not quadratically.
+    """
+    from .linsolve import refactor_pays
+
+    backup = _Backups(mdp, r_sa)
+    V = backup.to_state_major(init).clone()  # (S, B)
+    B = V.shape[1]
+    prev = torch.full((B,), float("inf"), dtype=V.dtype, device=V.device)
+    made = 0
+    for backups in range(1, MAX_KEPT_STEPS + 1):
+        policy, BV = backup(V)
+        F = BV - V
+        res = F.abs().amax(0) / V.abs().amax(0).clamp_min(1.0)
+        active = (res > 1e-2 * tol) & ((res > tol) | (res <= 0.5 * prev))
+        if not bool(active.any()):
+            return backup.from_state_major(V), backups, made
+        slow = active & refactor_pays(res, prev, 1e-2 * tol)
+        if bool(slow.any()):
+            idx = torch.nonzero(slow).squeeze(-1)
+            factors.refactor(idx, policy()[idx])
+            made += idx.numel()
+        idx = torch.nonzero(active).squeeze(-1)
+        V = V.clone()
+        V[:, idx] += factors.solve(idx, F.T[idx].unsqueeze(-1)).squeeze(-1).T
+        prev = torch.where(active, res, prev)
+    _report(f"soft policy iteration with kept factorisations did not converge within {MAX_KEPT_STEPS} steps "
+            f"(relative residual {float(res.max()):.3g} > tol={tol})", on_nonconvergence)
+    return backup.from_state_major(V), MAX_KEPT_STEPS, made
 
 
 def _exact_soft_values(mdp: TabularMDP, r_sa: Tensor, depth: int) -> Tensor:
@@ -477,6 +530,7 @@ def soft_value_iteration(
     method: str = "auto",
     linear_method: str = "auto",
     init: Tensor | None = None,
+    factors=None,
 ) -> SoftVIResult:
     """Soft value iteration for one or many rewards at once.
 
@@ -514,6 +568,11 @@ def soft_value_iteration(
             fixed point it stops at (within ``tol``), nor the gradients (``grad="unroll"`` with
             ``method="vi"`` still runs until the derivative, which starts from 0, has converged).
             Unused where the solution is exact (bounded depth, ``horizon``).
+        factors: with ``init``, a :class:`~torch_aitl.linsolve.KeptFactors` of ``R`` runs (``reward``
+            ``(R, S)``) for policies near the solution's, e.g. the last solve's: Newton's linear
+            solves then use them (:func:`_kept_newton`: a few triangular solves per step, a fresh
+            factorisation only for a run whose step stops paying), and they are updated in place.
+            The same fixed point (a tighter stopping test than without); without autograd only.
 
     On an MDP of bounded :attr:`~torch_aitl.mdp.TabularMDP.depth` ``D`` (every trajectory reaches
     a terminal state within ``D`` steps, as in the car world) the fixed point is reached exactly
@@ -541,7 +600,18 @@ def soft_value_iteration(
         return _finite_horizon(mdp, r_sa, int(horizon))
     tol = default_tol(r_sa.dtype) if tol is None else float(tol)
     init = _check_init(init, r_sa)
-    if not (torch.is_grad_enabled() and r_sa.requires_grad):  # nothing to differentiate
+    needs_grad = torch.is_grad_enabled() and r_sa.requires_grad
+    made = None
+    if factors is not None and init is not None and mdp.depth is not None:
+        factors = None  # exact from nothing: nothing to reuse
+    if factors is not None and init is not None and not needs_grad:
+        if r_sa.dim() != 3 or r_sa.shape[0] != factors.runs:
+            raise ValueError(f"factors: kept for {factors.runs} runs, expected a reward of shape ({factors.runs}, S)"
+                             f"{'' if not state_action else ', A'}, got {tuple(reward.shape)}")
+        with torch.no_grad():
+            V, iters, made = _kept_newton(mdp, r_sa, init, factors, tol, on_nonconvergence)
+        newton = iters - 1
+    elif not needs_grad:  # nothing to differentiate
         with torch.no_grad():
             V, iters, newton = _fixed_point(mdp, r_sa, tol, max_iter, on_nonconvergence, method=method,
                                             linear_method=linear_method, init=init)
@@ -554,7 +624,7 @@ def soft_value_iteration(
                                 linear_method=linear_method, init=init)
     Q, log_policy = _outputs(mdp, r_sa, V)
     return SoftVIResult(V=V, Q=Q, policy=log_policy.exp(), log_policy=log_policy, iterations=iters,
-                        newton_steps=newton)
+                        newton_steps=newton, factorisations=made)
 
 
 def value_iteration(
