@@ -268,3 +268,83 @@ def test_linear_warm_start_round_trips_and_matches_cold_solves():
     again.load_state_dict(solve.state_dict())
     nxt = lam + 0.01
     assert torch.equal(again(nxt).mu, solve(nxt).mu)
+
+
+def _grid(n=8, gamma=0.95):
+    """A slippery gridworld (cycles everywhere) and a reward to report."""
+    from torch_aitl.envs.gridworld import make_gridworld
+
+    mdp = make_gridworld(n, num_features=4, gamma=gamma, seed=3).mdp
+    return mdp, mdp.features_masked @ torch.tensor([1.0, -0.5, 0.3, 0.2], dtype=mdp.dtype)
+
+
+@pytest.mark.parametrize("solver", ["auto", "dense", "splu", "gmres"])
+def test_kept_factorisations_agree_with_cold_dense_solves_over_a_50_step_teaching_run(solver):
+    """Every refresh of a 50-step run, whichever solver carries it (dense LU and SuperLU keep their
+    factorisations across refreshes, GMRES keeps none), equals a cold dense solve of the same
+    reward from nothing to 1e-10: values, policy, mu and value. And a learner that keeps nothing
+    (``reuse=False``, the previous method) takes the same steps."""
+    mdp, r_eval = _grid()
+    R = 3
+    lam1 = torch.randn(R, 4, dtype=mdp.dtype, generator=torch.Generator().manual_seed(8))
+    warm = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, solver=solver)
+    cold = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, reuse=False)
+    for starts, mu_xi in _choices(mdp, 50, R, seed=9):
+        warm.step(starts, mu_xi)
+        cold.step(starts, mu_xi)
+        assert (warm.stats.factors is not None) == (solver != "gmres")
+        ref = policy_stats(mdp, warm.reward(), r_eval, method="dense", reuse=False)
+        for k in ("V", "policy", "mu", "value"):
+            torch.testing.assert_close(getattr(warm.stats, k), getattr(ref, k), rtol=0, atol=1e-10, msg=k)
+    torch.testing.assert_close(warm.lam, cold.lam, rtol=0, atol=1e-10)
+
+
+def test_kept_factorisations_reach_far_rewards_and_refresh_together_as_alone():
+    """A kept factorisation far from the new policy (a big parameter jump) is replaced, not trusted:
+    the answer is still the cold one. Two learners refreshed as one batch get what each gets alone."""
+    from torch_aitl.learners import refresh_together
+
+    mdp, r_eval = _grid(gamma=0.99)
+    a = SequentialMCEIRL(mdp, torch.zeros(2, 4, dtype=mdp.dtype), eta=0.5, eval_reward=r_eval)
+    b = SequentialMCEIRL(mdp, torch.ones(3, 4, dtype=mdp.dtype), eta=0.5, eval_reward=r_eval)
+    alone = [SequentialMCEIRL(mdp, x.lam.clone(), eta=0.5, eval_reward=r_eval) for x in (a, b)]
+    for t, ((sa, ma), (sb, mb)) in enumerate(zip(_choices(mdp, 6, 2, seed=1), _choices(mdp, 6, 3, seed=2))):
+        scale = 20.0 if t == 3 else 1.0  # one far jump
+        for learner, s, m in ((a, sa, ma), (b, sb, mb)):
+            learner.update(s, scale * m)
+        for learner, s, m in zip(alone, (sa, sb), (ma, mb)):
+            learner.step(s, scale * m)
+        refresh_together([a, b])
+        for together, single in zip((a, b), alone):
+            ref = policy_stats(mdp, together.reward(), r_eval, method="dense", reuse=False)
+            for k in ("V", "mu", "value"):
+                torch.testing.assert_close(getattr(together.stats, k), getattr(ref, k), rtol=0, atol=1e-10, msg=k)
+                torch.testing.assert_close(getattr(together.stats, k), getattr(single.stats, k), rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("solver", ["dense", "splu"])
+def test_a_resumed_learner_with_kept_factorisations_continues_bit_for_bit(tmp_path, solver):
+    """The kept factorisations are those of the last refresh's final policy, which the saved values
+    give back: a learner loaded from its state dict (values only) continues exactly as the
+    uninterrupted one, with either kept solver."""
+    mdp, r_eval = _grid()
+    choices = _choices(mdp, 10, 2, seed=4)
+    lam1 = torch.randn(2, 4, dtype=mdp.dtype, generator=torch.Generator().manual_seed(5))
+    full = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, solver=solver)
+    for starts, mu_xi in choices[:5]:
+        full.step(starts, mu_xi)
+    torch.save(full.state_dict(), tmp_path / "learner.pt")
+    saved = {k: getattr(full.stats, k).clone() for k in ("policy", "mu", "value", "V")}
+    saved_factors = full.stats.factors.policy.clone()
+    for starts, mu_xi in choices[5:]:
+        full.step(starts, mu_xi)
+    resumed = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, solver=solver)
+    resumed.load_state_dict(torch.load(tmp_path / "learner.pt", weights_only=True))
+    assert resumed.stats.factors.method == solver and torch.equal(resumed.stats.factors.policy, saved_factors)
+    for k in ("policy", "mu", "value", "V"):
+        assert torch.equal(getattr(resumed.stats, k), saved[k]), k
+    for starts, mu_xi in choices[5:]:
+        resumed.step(starts, mu_xi)
+    assert torch.equal(resumed.lam, full.lam)
+    for k in ("policy", "mu", "value", "V"):
+        assert torch.equal(getattr(resumed.stats, k), getattr(full.stats, k)), k

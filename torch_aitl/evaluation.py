@@ -117,7 +117,8 @@ class SolverPlan:
     keep: str | None
 
 
-def solver_plan(mdp: TabularMDP, *, method: str = "auto", batch: int = 1, state_reward: bool = True) -> SolverPlan:
+def solver_plan(mdp: TabularMDP, *, method: str = "auto", batch: int = 1, state_reward: bool = True,
+                reuse: bool = True) -> SolverPlan:
     """The one place that decides how policies' statistics are solved on ``mdp``, from its structure
     (depth, form, size), the device, the batch of ``batch`` policies and the reward's form
     (measurements: docs/solvers.md, *The solver policy*).
@@ -127,7 +128,7 @@ def solver_plan(mdp: TabularMDP, *, method: str = "auto", batch: int = 1, state_
     * cycles: soft policy iteration; the linear solver by :func:`choose_method` (``method``);
       factorisations kept across refreshes (:class:`~torch_aitl.linsolve.KeptFactors`: a
       warm-started Newton iteration's steps then cost triangular solves) when the solver factorises
-      (``"dense"`` or ``"splu"``) and ``batch`` of them fit in :data:`KEEP_BYTES`.
+      (``"dense"`` or ``"splu"``), ``batch`` of them fit in :data:`KEEP_BYTES`, and ``reuse``.
     """
     linear = choose_method(mdp, method)
     if mdp.depth is not None:
@@ -135,7 +136,7 @@ def solver_plan(mdp: TabularMDP, *, method: str = "auto", batch: int = 1, state_
                           else linear, None)
     S = mdp.num_states
     per_run = 8 * S * S if linear == "dense" else 72 * S ** 1.2
-    keep = linear if linear in ("dense", "splu") and batch * per_run <= KEEP_BYTES else None
+    keep = linear if reuse and linear in ("dense", "splu") and batch * per_run <= KEEP_BYTES else None
     return SolverPlan("newton", False, linear, "gmres" if linear == "iterative" else linear, keep)
 
 

@@ -27,7 +27,7 @@ import torch
 
 from .config import FIT_OPTIMIZERS, INIT_METHODS, OPTIMIZERS, SCHEDULES
 from .demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
-from .evaluation import occupancy_from, policy_reward, solve_forward, solver_plan
+from .evaluation import choose_method, occupancy_from, policy_reward, solve_forward, solver_plan
 from .layers import soft_evaluate
 from .linsolve import KeptFactors
 from .layers import supports as supports_fused
@@ -103,7 +103,8 @@ class PolicyStats:
 
 
 def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = None, *,
-                 init: Tensor | None = None, prev: PolicyStats | None = None) -> PolicyStats:
+                 init: Tensor | None = None, prev: PolicyStats | None = None, method: str = "auto",
+                 reuse: bool = True) -> PolicyStats:
     """Soft VI on ``reward (R, S)``, then ``mu`` (and the value under ``eval_reward``) in one solve.
 
     ``eval_reward`` is ``(S,)``, or ``(S, A)`` for a reward paid on state-action pairs (its
@@ -122,13 +123,18 @@ def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = N
     final factorisation and ``mu`` are then the same numbers whatever ``prev`` was (each call ends
     by factorising its final policy), so re-solving from a saved ``V`` reproduces the saved
     statistics exactly. Ignored (``None`` or a shape other than ``V``'s) where the solve is exact.
+
+    ``method``: the policy-evaluation solver (:data:`~torch_aitl.evaluation.METHODS`; ``"auto"``:
+    the plan's); ``reuse=False`` keeps no factorisations (each solve from scratch but for ``init``:
+    the baseline the kept ones are measured against).
     """
     rhs = mdp.features_masked
     state_action = eval_reward is not None and eval_reward.dim() == 2
     if eval_reward is not None and not state_action:
         rhs = torch.cat([rhs, (eval_reward * mdp.nonterminal).unsqueeze(-1).to(rhs.dtype)], dim=-1).detach()
     batched = isinstance(reward, Tensor) and reward.dim() == 2
-    plan = solver_plan(mdp, batch=reward.shape[0] if batched else 1, state_reward=not state_action)
+    plan = solver_plan(mdp, method=method, batch=reward.shape[0] if batched else 1, state_reward=not state_action,
+                       reuse=reuse)
     if (plan.fused and isinstance(reward, Tensor) and reward.dtype == mdp.dtype and reward.device == mdp.device):
         policy, sol = soft_evaluate(mdp, reward.detach(), rhs)
         V = factors = None
@@ -140,7 +146,7 @@ def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = N
         if (init is not None and prev is not None and prev.factors is not None and batched
                 and prev.factors.runs == reward.shape[0] and prev.factors.method == plan.keep):
             factors = prev.factors
-        sv = soft_value_iteration(mdp, reward, init=init, factors=factors)
+        sv = soft_value_iteration(mdp, reward, init=init, factors=factors, linear_method=plan.newton_linear)
         policy, V = sv.policy.detach(), (sv.V.detach() if cyclic else None)
         if state_action:
             r_pi = policy_reward(mdp, policy, eval_reward.detach(), state_action=True)  # (R, S)
@@ -152,7 +158,7 @@ def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = N
             factors = KeptFactors(mdp, plan.keep, policy)  # the final policy's: exact, and kept
             sol = factors.solve(None, rhs.expand(*policy.shape[:-1], rhs.shape[-1]).contiguous())
         else:
-            sol = solve_forward(mdp, policy, rhs)  # (R, S, d [+1])
+            sol = solve_forward(mdp, policy, rhs, method=plan.linear)  # (R, S, d [+1])
     d = mdp.num_features
     return PolicyStats(policy, sol[..., :d], sol[..., d] if eval_reward is not None else None, V, factors)
 
@@ -257,6 +263,8 @@ class Learner(ABC):
         stats: :class:`PolicyStats` of the current policy, every run.
         t: the step the next update is (1 before any demonstration).
         eval_reward: ``(S,)`` or ``(S, A)`` reward under which ``stats.value`` is reported, or ``None``.
+        solver, reuse: how :meth:`refresh` solves (:func:`policy_stats`'s ``method`` and ``reuse``;
+            defaults ``"auto"``, ``True``): every solver stays selectable.
         needs_occupancy: whether :meth:`step` needs the demonstrations' state occupancies
             ``rho_xi`` (a reward that is not linear in the features), not only ``mu_xi``.
 
@@ -268,11 +276,13 @@ class Learner(ABC):
     needs_occupancy = False
 
     def __init__(self, mdp: TabularMDP, *, eta: float, schedule: str, radius: float, eval_reward: Tensor | None,
-                 eta_key: str) -> None:
+                 eta_key: str, solver: str = "auto", reuse: bool = True) -> None:
         check_rate(eta, schedule, key=eta_key)
         self.mdp, self.eta, self.schedule, self.radius = mdp, float(eta), schedule, float(radius)
         self.eval_reward = eval_reward
         self.t = 1
+        choose_method(mdp, solver)  # validates the name
+        self.solver, self.reuse = solver, bool(reuse)
 
     @property
     @abstractmethod
@@ -322,7 +332,7 @@ class Learner(ABC):
         ``mu``, :func:`policy_stats`'s ``prev``)."""
         self.set_stats(policy_stats(self.mdp, self.reward(), self.eval_reward,
                                     init=self.warm_start() if init is None else init,
-                                    prev=getattr(self, "stats", None)))
+                                    prev=getattr(self, "stats", None), method=self.solver, reuse=self.reuse))
 
     def set_stats(self, stats: PolicyStats) -> None:
         """Take ``stats`` as those of the current parameters (remembered for :meth:`warm_start`)."""
@@ -366,8 +376,10 @@ class Learner(ABC):
         return soft_value_iteration(self.mdp, self.averaged_reward()).policy.detach()
 
     def refreshes_with(self, other: "Learner") -> bool:
-        """Whether one :func:`policy_stats` call can refresh both (same MDP and evaluation reward, by value)."""
-        return _same_mdp(self.mdp, other.mdp) and _same_reward(self.eval_reward, other.eval_reward)
+        """Whether one :func:`policy_stats` call can refresh both (same MDP and evaluation reward, by
+        value, and the same solver options)."""
+        return (_same_mdp(self.mdp, other.mdp) and _same_reward(self.eval_reward, other.eval_reward)
+                and (self.solver, self.reuse) == (other.solver, other.reuse))
 
 
 class SequentialMCEIRL(Learner):
@@ -379,11 +391,14 @@ class SequentialMCEIRL(Learner):
         eta: learning rate (or the schedule's scale); schedule: one of :data:`SCHEDULES`.
         radius: Omega's radius ``r``.
         eval_reward: ``(S,)`` or ``(S, A)``, optional: the reward under which to report the policy's value.
+        solver, reuse: how the policy statistics are solved (:class:`Learner`).
     """
 
     def __init__(self, mdp: TabularMDP, lam1: Tensor, *, eta: float, schedule: str = "constant",
-                 radius: float = float("inf"), eval_reward: Tensor | None = None) -> None:
-        super().__init__(mdp, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward, eta_key="learner.eta")
+                 radius: float = float("inf"), eval_reward: Tensor | None = None, solver: str = "auto",
+                 reuse: bool = True) -> None:
+        super().__init__(mdp, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward, eta_key="learner.eta",
+                         solver=solver, reuse=reuse)
         self.lam = project_ball(lam1.to(mdp.dtype), self.radius)
         self.lam_sum = torch.zeros_like(self.lam)
         self.refresh()
@@ -457,14 +472,17 @@ class NeuralMCEIRL(Learner):
         optimizer: ``"sgd"`` or ``"adam"``; betas, eps: Adam's constants.
         radius: project ``theta`` onto the ball of this radius after each step (``inf``: none).
         eval_reward: ``(S,)`` or ``(S, A)`` reward under which to report the policy's value.
+        solver, reuse: how the policy statistics are solved (:class:`Learner`).
     """
 
     needs_occupancy = True
 
     def __init__(self, mdp: TabularMDP, reward_fn, theta1: Tensor, *, eta: float, schedule: str = "constant",
                  optimizer: str = "sgd", betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
-                 radius: float = float("inf"), eval_reward: Tensor | None = None) -> None:
-        super().__init__(mdp, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward, eta_key="reward.eta")
+                 radius: float = float("inf"), eval_reward: Tensor | None = None, solver: str = "auto",
+                 reuse: bool = True) -> None:
+        super().__init__(mdp, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward, eta_key="reward.eta",
+                         solver=solver, reuse=reuse)
         if optimizer not in OPTIMIZERS:
             raise ValueError(f"reward.optimizer: unknown {optimizer!r}; expected one of {OPTIMIZERS}")
         if theta1.dim() != 2 or theta1.shape[1] != reward_fn.num_params:
@@ -580,7 +598,8 @@ def refresh_together(learners, groups: list[list[int]] | None = None) -> list[Po
         warm = [learners[i].warm_start() for i in g]
         init = None if any(v is None for v in warm) else torch.cat(warm)
         stats = policy_stats(first.mdp, rewards, first.eval_reward, init=init,
-                             prev=_cat_stats([getattr(learners[i], "stats", None) for i in g]))
+                             prev=_cat_stats([getattr(learners[i], "stats", None) for i in g]),
+                             method=first.solver, reuse=first.reuse)
         lo = 0
         for i in g:
             hi = lo + learners[i].params.shape[0]

@@ -408,7 +408,9 @@ def _factor(mdp: TabularMDP, spla, asm: _Assembly, data: np.ndarray) -> _Factor:
     if asm.q is None:
         lu = spla.splu(asm.csr(data).tocsc(), permc_spec="MMD_AT_PLUS_A", **opts)
         mdp.__dict__["_lu_order"] = np.argsort(lu.perm_c)
-        return _Factor(lu, None)
+        # Factorised again the way every later matrix is: a factorisation is then a function of
+        # its matrix alone, whichever came first (a resumed run rebuilds kept ones bit for bit).
+        asm = _assembly(mdp, pattern(mdp))
     return _Factor(spla.splu(asm.permuted_csc(data), permc_spec="NATURAL", **opts), asm.q)
 
 
