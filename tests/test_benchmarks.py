@@ -91,3 +91,17 @@ def test_auto_threshold_benchmark_times_both_solvers_and_they_agree(capsys):
     assert [r[0] for r in rows] == [16, 36] and all(r[1] > 0 and r[2] > 0 for r in rows)
     assert all(r[3] < 1e-9 for r in rows)  # the two solvers give the same mu
     assert "| 36 |" in capsys.readouterr().out
+
+
+def test_teaching_benchmark_runs_cold_and_warm_and_they_agree():
+    """``python -m benchmarks.teaching`` at a tiny size: both methods run (each in its own process),
+    report their loop time and peak memory, and end at the same parameters."""
+    sys.path.insert(0, ROOT)
+    try:
+        from benchmarks.teaching import main
+    finally:
+        sys.path.remove(ROOT)
+    rows = main(["--sizes", "4", "--gammas", "0.9", "--steps", "3"])
+    assert [r["method"] for r in rows] == ["cold", "warm"]
+    assert all(r["loop"] > 0 and r["peak"] > 2**20 for r in rows)
+    assert rows[0]["diff"] < 1e-8

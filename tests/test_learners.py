@@ -287,7 +287,7 @@ def test_kept_factorisations_agree_with_cold_dense_solves_over_a_50_step_teachin
     mdp, r_eval = _grid()
     R = 3
     lam1 = torch.randn(R, 4, dtype=mdp.dtype, generator=torch.Generator().manual_seed(8))
-    warm = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, solver=solver)
+    warm = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, solver=solver, reuse="always")
     cold = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, reuse=False)
     for starts, mu_xi in _choices(mdp, 50, R, seed=9):
         warm.step(starts, mu_xi)
@@ -330,7 +330,7 @@ def test_a_resumed_learner_with_kept_factorisations_continues_bit_for_bit(tmp_pa
     mdp, r_eval = _grid()
     choices = _choices(mdp, 10, 2, seed=4)
     lam1 = torch.randn(2, 4, dtype=mdp.dtype, generator=torch.Generator().manual_seed(5))
-    full = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, solver=solver)
+    full = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, solver=solver, reuse="always")
     for starts, mu_xi in choices[:5]:
         full.step(starts, mu_xi)
     torch.save(full.state_dict(), tmp_path / "learner.pt")
@@ -338,7 +338,7 @@ def test_a_resumed_learner_with_kept_factorisations_continues_bit_for_bit(tmp_pa
     saved_factors = full.stats.factors.policy.clone()
     for starts, mu_xi in choices[5:]:
         full.step(starts, mu_xi)
-    resumed = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, solver=solver)
+    resumed = SequentialMCEIRL(mdp, lam1, eta=0.1, eval_reward=r_eval, solver=solver, reuse="always")
     resumed.load_state_dict(torch.load(tmp_path / "learner.pt", weights_only=True))
     assert resumed.stats.factors.method == solver and torch.equal(resumed.stats.factors.policy, saved_factors)
     for k in ("policy", "mu", "value", "V"):

@@ -94,6 +94,13 @@ def choose_method(mdp: TabularMDP, method: str = "auto") -> str:
 KEEP_BYTES = 2**30
 
 
+#: The solvers whose factorisations ``reuse=True`` keeps across refreshes: dense LU (measured 3.2x
+#: faster teaching at 100 states, gamma 0.9). Not SuperLU: :func:`~torch_aitl.linsolve.splu`
+#: already reuses its last factorisations across solves, and keeping them per run measured no
+#: faster at 900 states (docs/solvers.md, *The solver policy*); ``reuse="always"`` selects it.
+KEEP_AUTO = ("dense",)
+
+
 @dataclass(frozen=True)
 class SolverPlan:
     """How the statistics of policies on one MDP are solved (:func:`solver_plan`).
@@ -118,7 +125,7 @@ class SolverPlan:
 
 
 def solver_plan(mdp: TabularMDP, *, method: str = "auto", batch: int = 1, state_reward: bool = True,
-                reuse: bool = True) -> SolverPlan:
+                reuse: bool | str = True) -> SolverPlan:
     """The one place that decides how policies' statistics are solved on ``mdp``, from its structure
     (depth, form, size), the device, the batch of ``batch`` policies and the reward's form
     (measurements: docs/solvers.md, *The solver policy*).
@@ -127,8 +134,9 @@ def solver_plan(mdp: TabularMDP, *, method: str = "auto", batch: int = 1, state_
       sparse MDP;
     * cycles: soft policy iteration; the linear solver by :func:`choose_method` (``method``);
       factorisations kept across refreshes (:class:`~torch_aitl.linsolve.KeptFactors`: a
-      warm-started Newton iteration's steps then cost triangular solves) when the solver factorises
-      (``"dense"`` or ``"splu"``), ``batch`` of them fit in :data:`KEEP_BYTES`, and ``reuse``.
+      warm-started Newton iteration's steps then cost triangular solves) when ``reuse`` is
+      ``True`` and the solver is one of :data:`KEEP_AUTO`, or ``reuse="always"`` and it factorises
+      (``"dense"`` or ``"splu"``), and ``batch`` of them fit in :data:`KEEP_BYTES`.
     """
     linear = choose_method(mdp, method)
     if mdp.depth is not None:
@@ -136,7 +144,8 @@ def solver_plan(mdp: TabularMDP, *, method: str = "auto", batch: int = 1, state_
                           else linear, None)
     S = mdp.num_states
     per_run = 8 * S * S if linear == "dense" else 72 * S ** 1.2
-    keep = linear if reuse and linear in ("dense", "splu") and batch * per_run <= KEEP_BYTES else None
+    factorises = linear in ("dense", "splu") and batch * per_run <= KEEP_BYTES
+    keep = linear if factorises and (reuse == "always" or (reuse is True and linear in KEEP_AUTO)) else None
     return SolverPlan("newton", False, linear, "gmres" if linear == "iterative" else linear, keep)
 
 

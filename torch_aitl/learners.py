@@ -104,7 +104,7 @@ class PolicyStats:
 
 def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = None, *,
                  init: Tensor | None = None, prev: PolicyStats | None = None, method: str = "auto",
-                 reuse: bool = True) -> PolicyStats:
+                 reuse: bool | str = True) -> PolicyStats:
     """Soft VI on ``reward (R, S)``, then ``mu`` (and the value under ``eval_reward``) in one solve.
 
     ``eval_reward`` is ``(S,)``, or ``(S, A)`` for a reward paid on state-action pairs (its
@@ -125,8 +125,9 @@ def policy_stats(mdp: TabularMDP, reward: Tensor, eval_reward: Tensor | None = N
     statistics exactly. Ignored (``None`` or a shape other than ``V``'s) where the solve is exact.
 
     ``method``: the policy-evaluation solver (:data:`~torch_aitl.evaluation.METHODS`; ``"auto"``:
-    the plan's); ``reuse=False`` keeps no factorisations (each solve from scratch but for ``init``:
-    the baseline the kept ones are measured against).
+    the plan's); ``reuse``: ``True`` keeps factorisations where the plan measured it pays,
+    ``"always"`` wherever the solver factorises, ``False`` nowhere (each solve from scratch but
+    for ``init``: the baseline the kept ones are measured against).
     """
     rhs = mdp.features_masked
     state_action = eval_reward is not None and eval_reward.dim() == 2
@@ -264,7 +265,8 @@ class Learner(ABC):
         t: the step the next update is (1 before any demonstration).
         eval_reward: ``(S,)`` or ``(S, A)`` reward under which ``stats.value`` is reported, or ``None``.
         solver, reuse: how :meth:`refresh` solves (:func:`policy_stats`'s ``method`` and ``reuse``;
-            defaults ``"auto"``, ``True``): every solver stays selectable.
+            defaults ``"auto"``, ``True``): every solver stays selectable, kept factorisations
+            included (``reuse="always"``).
         needs_occupancy: whether :meth:`step` needs the demonstrations' state occupancies
             ``rho_xi`` (a reward that is not linear in the features), not only ``mu_xi``.
 
@@ -276,13 +278,15 @@ class Learner(ABC):
     needs_occupancy = False
 
     def __init__(self, mdp: TabularMDP, *, eta: float, schedule: str, radius: float, eval_reward: Tensor | None,
-                 eta_key: str, solver: str = "auto", reuse: bool = True) -> None:
+                 eta_key: str, solver: str = "auto", reuse: bool | str = True) -> None:
         check_rate(eta, schedule, key=eta_key)
         self.mdp, self.eta, self.schedule, self.radius = mdp, float(eta), schedule, float(radius)
         self.eval_reward = eval_reward
         self.t = 1
         choose_method(mdp, solver)  # validates the name
-        self.solver, self.reuse = solver, bool(reuse)
+        if reuse not in (True, False, "always"):
+            raise ValueError(f"reuse: expected True, False or 'always', got {reuse!r}")
+        self.solver, self.reuse = solver, reuse
 
     @property
     @abstractmethod
@@ -396,7 +400,7 @@ class SequentialMCEIRL(Learner):
 
     def __init__(self, mdp: TabularMDP, lam1: Tensor, *, eta: float, schedule: str = "constant",
                  radius: float = float("inf"), eval_reward: Tensor | None = None, solver: str = "auto",
-                 reuse: bool = True) -> None:
+                 reuse: bool | str = True) -> None:
         super().__init__(mdp, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward, eta_key="learner.eta",
                          solver=solver, reuse=reuse)
         self.lam = project_ball(lam1.to(mdp.dtype), self.radius)
@@ -480,7 +484,7 @@ class NeuralMCEIRL(Learner):
     def __init__(self, mdp: TabularMDP, reward_fn, theta1: Tensor, *, eta: float, schedule: str = "constant",
                  optimizer: str = "sgd", betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
                  radius: float = float("inf"), eval_reward: Tensor | None = None, solver: str = "auto",
-                 reuse: bool = True) -> None:
+                 reuse: bool | str = True) -> None:
         super().__init__(mdp, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward, eta_key="reward.eta",
                          solver=solver, reuse=reuse)
         if optimizer not in OPTIMIZERS:
