@@ -8,8 +8,10 @@ in one invocation, each in its own process (its own peak memory):
 * ``cold``: the learner keeps nothing but its values (``reuse=False``): every refresh is soft
   policy iteration from the extrapolated values, a fresh factorisation per Newton step, and
   ``mu`` from one more (the method before kept factorisations);
-* ``warm``: the default: the last refresh's factorisations carry the next one's Newton steps,
-  and each refresh ends by factorising its final policy for ``mu`` (``torch_aitl.learners.policy_stats``).
+* ``warm``: the default (``reuse=True``): where the solver plan keeps factorisations (dense LU),
+  the last refresh's carry the next one's Newton steps, and each refresh ends by factorising its
+  final policy for ``mu`` (``torch_aitl.learners.policy_stats``);
+* ``always`` (``reuse="always"``): the same with SuperLU factorisations kept too.
 
 Printed: the teaching loop's seconds (``Experiment.run``, like ``loop_seconds`` of
 ``summary.json``), per step, the loop extrapolated to 300 steps where fewer were run, the peak
@@ -53,7 +55,7 @@ def worker(path: str, steps: int, method: str, teacher: str) -> dict:
     cfg = {"env": {"name": "npz", "path": path}, "teacher": {"name": teacher}, "steps": steps, "runs": 30,
            "logging": {"figures": False, "tensorboard": False, "progress": False}}
     exp = build_experiment(cfg)
-    exp.learner.reuse = method == "warm"
+    exp.learner.reuse = {"cold": False, "warm": True, "always": "always"}[method]
     t0 = time.perf_counter()
     exp.run()
     loop = time.perf_counter() - t0
@@ -72,7 +74,7 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--sizes", default="10,30,100", help="grid sides, comma-separated")
     parser.add_argument("--gammas", default="0.9,0.99", help="discounts, comma-separated")
     parser.add_argument("--steps", default="300,300,5", help="teaching steps per size (one, or one per size)")
-    parser.add_argument("--methods", default="cold,warm", help="cold, warm or both (comma-separated)")
+    parser.add_argument("--methods", default="cold,warm", help="of cold, warm, always (comma-separated)")
     parser.add_argument("--teacher", default="assistive")
     parser.add_argument("--worker", nargs=4, metavar=("NPZ", "STEPS", "METHOD", "TEACHER"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)

@@ -201,8 +201,9 @@ def extrapolate_values(stats: PolicyStats, step: Tensor) -> Tensor:
 class LinearWarmStart:
     """:func:`policy_stats` of a sequence of nearby linear rewards ``lam @ phi^T``, each soft VI
     warm-started from the last solve extrapolated to first order, ``V + mu (lam - lam_last)``
-    (``dV_soft / d lambda = mu``): for a caller that solves for slowly moving parameters (an
-    estimate refitted every step, gradient ascent). Nothing changes where the solve is exact
+    (``dV_soft / d lambda = mu``), and reusing the last solve's kept factorisations (:func:`policy_stats`'s
+    ``prev``): for a caller that solves for slowly moving parameters (an estimate refitted every
+    step, gradient ascent). Nothing changes where the solve is exact
     (bounded depth). :meth:`state_dict` / :meth:`load_state_dict` carry the last solve so that a
     resumed sequence continues from the very same numbers (re-solving from a saved ``V`` returns it).
     """

@@ -611,8 +611,9 @@ def soft_value_iteration(
             always exact.
         linear_method: the linear solver of the Newton steps (as ``adjoint_method``).
         init: a starting guess ``V0`` of shape ``V``'s (``reward``'s without the action axis),
-            e.g. the solution for a nearby reward: Newton then starts from it (no warm-up sweeps)
-            and typically needs one or two steps. It changes where the iteration starts, not the
+            e.g. the solution for a nearby reward: Newton then starts from it (no warm-up sweeps),
+            and needs as many steps as its distance asks (2-7 for a teaching step's move,
+            docs/solvers.md, *The solver policy*). It changes where the iteration starts, not the
             fixed point it stops at (within ``tol``), nor the gradients (``grad="unroll"`` with
             ``method="vi"`` still runs until the derivative, which starts from 0, has converged).
             Unused where the solution is exact (bounded depth, ``horizon``).
