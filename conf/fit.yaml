@@ -13,6 +13,13 @@ defaults:
 
 hydra:
   run:
-    dir: outputs/fit/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    # Never an earlier fit's directory: microseconds and the process id; the fit writes .hydra/
+    # itself once it holds the directory's lock.
+    dir: outputs/fit/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}-${aitl_pid:}
+  output_subdir: null
   job:
     chdir: false
+  job_logging:  # the log file opens only if something is logged
+    handlers:
+      file:
+        delay: true

@@ -336,6 +336,7 @@ class ScotConfig:
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
     device: str = opt("cpu", string, "cpu | cuda[:N]")
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "torch intra-op threads")
+    overwrite: bool = opt(False, boolean, "replace what the output directory already holds (deleted first)")
 
 
 def load_scot_config(cfg: Any) -> ScotConfig:
@@ -457,6 +458,8 @@ class Config:
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "1 is fastest at the paper's size")
     resume: str | None = opt(None, anything, "a run directory: continue its run from checkpoint.pt")
+    overwrite: bool = opt(False, boolean, "replace the run already in the run directory (its outputs are deleted "
+                          "first); without it such a directory is refused")
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
@@ -631,7 +634,7 @@ def _check_scales(c: Config) -> None:
 
     eps, big = torch.finfo(c.torch_dtype).eps, torch.finfo(c.torch_dtype).max
     gamma = c.env.discount()
-    if gamma is None:
+    if gamma is None or gamma >= 1.0:  # undiscounted: values are bounded by the episodes' length, checked when built
         return
     horizon = 1.0 / (1.0 - gamma)
     limit = 1.0 / eps

@@ -5,7 +5,7 @@
 # callback writes paper/ in the sweep dir.
 hydra:
   sweep:
-    dir: multirun/paper
+    dir: multirun/paper/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}-${aitl_pid:}  # a new directory for every sweep
   sweeper:
     params:
       teacher: assistive,agnostic

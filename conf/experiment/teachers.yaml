@@ -8,7 +8,7 @@
 # teacher.rollouts=1,4,16,64`.
 hydra:
   sweep:
-    dir: multirun/teachers
+    dir: multirun/teachers/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}-${aitl_pid:}  # a new directory for every sweep
   sweeper:
     params:
       teacher: agnostic,blackbox,curriculum,assistive_rollouts,assistive,synthetic

@@ -25,7 +25,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import OmegaConf
 
 from .records import read_metrics
-from .report import demonstrations_needed, job_status
+from .report import check_sweep_dir, demonstrations_needed, job_status
 
 __all__ = ["FRACTIONS", "collect_jobs", "label", "comparison_table", "comparison_report",
            "TeachersReport"]
@@ -198,6 +198,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("sweep_dir", help="the sweep's directory (hydra.sweep.dir)")
     parser.add_argument("--no-scot", action="store_true", help="leave out SCOT's row")
     args = parser.parse_args(argv)
+    try:
+        check_sweep_dir(args.sweep_dir)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     comparison_report(args.sweep_dir, scot=not args.no_scot)
     print((Path(args.sweep_dir) / "teachers" / "table.md").read_text())
     return 0

@@ -35,7 +35,12 @@ def register() -> None:
     cs.store(name="base_config", node=top)
     scot = asdict(ScotConfig())
     scot.pop("env")
-    cs.store(name="scot_config", node={"defaults": [{"env": "car"}, "_self_"], **scot})
+    # Output directories that never collide (as aitl-train's): SCOT writes .hydra/ itself once it
+    # holds its directory's lock (torch_aitl.app.rundir.hold_output_dir).
+    unique = "${now:%Y-%m-%d}/${now:%H-%M-%S-%f}-${aitl_pid:}"
+    hydra = {"run": {"dir": f"outputs/scot/{unique}"}, "sweep": {"dir": f"multirun/scot/{unique}"},
+             "output_subdir": None, "job": {"chdir": False}, "job_logging": {"handlers": {"file": {"delay": True}}}}
+    cs.store(name="scot_config", node={"defaults": [{"env": "car"}, "_self_"], **scot, "hydra": hydra})
     for group, options in GROUPS.items():
         for name in options:
             _store(cs, group, name)

@@ -25,6 +25,7 @@ from ..envs.tabular_config import NpzEnvConfig, required
 from ..fit import HISTORY_COLUMNS, FitOptions, FitResult, fit_reward
 from ..mdp import Tensor
 from .config import register
+from .rundir import hold_output_dir, register_resolvers
 
 __all__ = ["FitLoggingConfig", "FitAppConfig", "load_fit_config", "run_fit", "write_fit_outputs", "main"]
 
@@ -52,8 +53,7 @@ class FitAppConfig:
     device: str = opt("cpu", string, "cpu | cuda[:N]")
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "torch intra-op threads")
-
-
+    overwrite: bool = opt(False, boolean, "replace what the output directory already holds (deleted first)")
 
 
 # -------------------------------------------------------------------------------- outputs
@@ -266,12 +266,15 @@ def main() -> None:
 
     register()
     _register_fit()
+    register_resolvers()
 
     @hydra.main(version_base="1.3", config_path="pkg://torch_aitl.conf", config_name="fit")
     def app(cfg) -> None:
-        out_dir = HydraConfig.get().runtime.output_dir
+        hc = HydraConfig.get()
+        out_dir = hc.runtime.output_dir
         try:
             c = load_fit_config(cfg)
+            lock = hold_output_dir(out_dir, cfg, hc, overwrite=c.overwrite, what="a fit")
             torch.set_num_threads(c.threads)
             result, _ = run_fit(c, out_dir)
         except (ConfigError, ValueError, TypeError) as err:
@@ -282,6 +285,7 @@ def main() -> None:
         print(f"fit {status} after {result.iterations} iterations: log-likelihood {f['log_likelihood']:.6g}, "
               f"||mu^D - mu^pi|| {f['mu_gap']:.3g}, grad norm {f['grad_norm']:.3g}")
         print(f"outputs: {out_dir}")
+        lock.release()  # held while the fit wrote its directory
 
     app()
 

@@ -27,9 +27,9 @@ from typing import Any, Sequence
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from . import STARTED
-from .rundir import RunDirLocked, lock_run_dir, write_job_config
+from .rundir import RunDirLocked, claim_run_dir, lock_run_dir, write_job_config
 
-__all__ = ["BATCHABLE", "JobSpec", "run_jobs", "batch_key", "launch"]
+__all__ = ["BATCHABLE", "JobSpec", "headline", "run_jobs", "batch_key", "launch"]
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,18 @@ class JobSpec:
 def _fail(code: int, message: str) -> None:
     print(message, file=sys.stderr)
     sys.exit(code)
+
+
+def headline(summary: dict) -> str:
+    """One line with a finished run's headline numbers (from its ``summary.json``)."""
+    parts = [f"{summary.get('teacher')} x{summary.get('runs')} runs, {summary.get('steps')} steps"]
+    for key, label in (("final_lambda_dist_mean", "final ||lambda - lambda*||"), ("output_value_gap_mean", "value gap"),
+                       ("output_reward_dist_mean", "reward distance")):
+        if isinstance(summary.get(key), (int, float)):
+            parts.append(f"{label} {summary[key]:.4g}")
+    if isinstance(summary.get("wall_seconds"), (int, float)):
+        parts.append(f"{summary['wall_seconds']:.1f} s")
+    return "done: " + ", ".join(parts)
 
 
 def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: dict | None = None) -> list[dict]:
@@ -81,6 +93,16 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: 
                 locks.append(lock_run_dir(spec.out_dir))  # before anything is written into the directory
             except RunDirLocked as err:
                 _fail(3, f"error: {err}")
+        for spec in specs:  # no output is ever replaced unless overwrite=true says so
+            if spec.cfg.get("resume"):
+                if spec.cfg.get("overwrite"):
+                    _fail(2, "error: overwrite=true and resume= contradict each other: a resume continues the "
+                             "run in its directory; drop one of them")
+                continue
+            try:
+                claim_run_dir(spec.out_dir, overwrite=bool(spec.cfg.get("overwrite")))
+            except ValueError as err:
+                _fail(2, f"error: {err}")
         try:
             torch.set_num_threads(int(specs[0].cfg.threads))
             if len(specs) == 1:
@@ -105,6 +127,7 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: 
             if summary.get("interrupted"):
                 print(f"outputs: {spec.out_dir} (interrupted at step {summary['step']}/{summary['steps']})")
             else:
+                print(headline(summary))
                 print(f"outputs: {spec.out_dir}")
         if interrupted:
             sys.exit(128 + interrupted[0]["signal_number"])

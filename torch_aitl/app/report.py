@@ -57,6 +57,16 @@ def job_status(job_dir: str | Path, steps: int) -> str | None:
     return None
 
 
+def check_sweep_dir(sweep_dir: str) -> None:
+    """Refuse (``ValueError``) a path that is not the directory of a ``-m`` sweep with at least one job."""
+    path = Path(sweep_dir)
+    if not path.is_dir():
+        raise ValueError(f"{sweep_dir} is not a directory; expected the directory of a -m sweep (hydra.sweep.dir)")
+    if not any(path.glob("*/.hydra/config.yaml")):
+        raise ValueError(f"{sweep_dir} holds no sweep jobs (no <job>/.hydra/config.yaml); expected the directory "
+                         "of a -m sweep (hydra.sweep.dir), e.g. the one `train.py -m experiment=paper` printed")
+
+
 def collect_jobs(sweep_dir: str, *, partial: bool = False, columns=None) -> list[dict[str, Any]]:
     """Every job under ``sweep_dir``: its teacher, init_tasks, metrics table and ``unfinished`` status.
 
@@ -66,6 +76,7 @@ def collect_jobs(sweep_dir: str, *, partial: bool = False, columns=None) -> list
         UnfinishedJobs: naming every job that did not finish, unless ``partial=True`` (then those
             jobs carry ``unfinished``: what is missing, and the report marks them).
     """
+    check_sweep_dir(sweep_dir)
     jobs, bad = [], []
     for cfg_path in sorted(Path(sweep_dir).glob("*/.hydra/config.yaml")):
         job_dir = cfg_path.parent.parent
@@ -214,6 +225,9 @@ def main(argv: list[str] | None = None) -> int:
     except UnfinishedJobs as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print((Path(args.sweep_dir) / "paper" / "table.md").read_text())
     return 0
 

@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import fcntl
 import os
+import shutil
 
 from omegaconf import OmegaConf
 
-__all__ = ["LOCK_FILE", "RunDirLocked", "RunLock", "lock_run_dir", "register_resolvers", "write_job_config"]
+__all__ = ["LOCK_FILE", "RunDirLocked", "RunLock", "lock_run_dir", "register_resolvers", "write_job_config",
+           "previous_outputs", "claim_run_dir", "hold_output_dir"]
 
 LOCK_FILE = ".lock"
 
@@ -60,6 +62,54 @@ def lock_run_dir(run_dir: str) -> RunLock:
     os.ftruncate(fd, 0)
     os.write(fd, f"{os.getpid()}\n".encode())
     return RunLock(run_dir, fd)
+
+
+def previous_outputs(run_dir: str) -> list[str]:
+    """The names in ``run_dir`` other than its lock: what an earlier run (or anything else) left there."""
+    if not os.path.isdir(run_dir):
+        return []
+    return sorted(n for n in os.listdir(run_dir) if n != LOCK_FILE)
+
+
+def claim_run_dir(run_dir: str, *, overwrite: bool, what: str = "a run", resume_hint: bool = True) -> None:
+    """Make ``run_dir`` (locked by this process) an empty directory for a new run.
+
+    A directory that holds anything but its lock is refused (``ValueError`` naming it and what it
+    holds) unless ``overwrite``, in which case its contents are deleted first, completely.
+    """
+    old = previous_outputs(run_dir)
+    if not old:
+        return
+    if not overwrite:
+        shown = ", ".join(old[:4]) + (", ..." if len(old) > 4 else "")
+        use = f"use resume={run_dir}, another directory" if resume_hint else "use another directory"
+        raise ValueError(f"{run_dir} holds {what} ({shown}); {use}, or overwrite=true to delete it and start again")
+    for name in old:
+        path = os.path.join(run_dir, name)
+        if os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path)
+        else:
+            os.remove(path)
+
+
+def hold_output_dir(out_dir: str, cfg, hydra_cfg, *, overwrite: bool, what: str) -> RunLock:
+    """For a command that writes one output directory (``aitl-fit``, ``aitl-scot``): lock it,
+    refuse it if it holds anything (:func:`claim_run_dir`), write its ``.hydra/``. Exits 3 when
+    another process holds it; raises ``ValueError`` (the commands' exit 2) when it is refused."""
+    import sys
+
+    try:
+        lock = lock_run_dir(out_dir)
+    except RunDirLocked as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(3)
+    try:
+        claim_run_dir(out_dir, overwrite=overwrite, what=what, resume_hint=False)
+    except ValueError:
+        lock.release()
+        raise
+    write_job_config(out_dir, cfg, hydra_cfg)
+    return lock
 
 
 def write_job_config(run_dir: str, cfg, hydra_cfg) -> None:

@@ -11,6 +11,7 @@ import torch
 
 from ..scot import TABLE_HEADER, run_config, table_row
 from .config import register
+from .rundir import hold_output_dir, register_resolvers
 
 __all__ = ["main"]
 
@@ -26,14 +27,18 @@ def main() -> None:
     from ..config import ConfigError, load_scot_config
 
     register()
+    register_resolvers()
 
     @hydra.main(version_base="1.3", config_path=None, config_name="scot_config")
     def app(cfg) -> dict:
         try:
             c = load_scot_config(cfg)
             torch.set_num_threads(c.threads)
-            out_dir = HydraConfig.get().runtime.output_dir
+            hc = HydraConfig.get()
+            out_dir = hc.runtime.output_dir
+            lock = hold_output_dir(out_dir, cfg, hc, overwrite=c.overwrite, what="SCOT's outputs")
             summary = run_config(c, out_dir)
+            lock.release()
         except (ConfigError, ValueError) as err:
             print(f"error: {err}", file=sys.stderr)
             sys.exit(2)

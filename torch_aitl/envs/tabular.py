@@ -171,6 +171,11 @@ class TabularWorld:
             rows, cols = (int(x) for x in self.grid_shape)
             if rows < 1 or cols < 1 or rows * cols > S:
                 raise ValueError(f"grid_shape: expected (rows, cols) with rows * cols <= S = {S}, got {tuple(self.grid_shape)}")
+            beyond = (~mdp.terminal[rows * cols:]).nonzero().flatten()
+            if beyond.numel():  # only absorbing states may lie outside the grid (a goal, a sink)
+                raise ValueError(f"grid_shape: {(rows, cols)} covers states 0..{rows * cols - 1} of {S}; the states beyond "
+                                 f"the grid must be terminal, but state {rows * cols + int(beyond[0])} is not "
+                                 f"(expected rows * cols = {S}, or terminal states after the grid)")
             self.grid_shape = (rows, cols)
         if self.action_names is not None and len(self.action_names) != A:
             raise ValueError(f"action_names: expected {A} names (one per action), got {len(self.action_names)}")

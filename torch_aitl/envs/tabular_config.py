@@ -19,6 +19,9 @@ overflows is reported before anything is computed (:func:`torch_aitl.config.vali
 
 from __future__ import annotations
 
+import math
+import zipfile
+import zlib
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -26,6 +29,7 @@ import numpy as np
 
 from ..checks import ConfigError, boolean, fail, integer, number, number_list, opt, optional
 from ..config import IMPLIED, EnvConfig, register_env
+from .tabular import effective_horizon
 
 __all__ = ["GYM_INSTALL_HINT", "TABULAR_IMPLIED", "NpzEnvConfig", "GymEnvConfig", "required"]
 
@@ -77,6 +81,17 @@ def _check_tasks(tasks: list | None, num_states: int) -> None:
                 fail(f"env.tasks[{k}]", group, f"state indices in 0..{num_states - 1}")
 
 
+#: The longest demonstrations a world may ask for: every teaching step samples and sums over that
+#: many steps, so a longer one is a typo or a default gone wrong (gamma near 1), refused at once.
+MAX_HORIZON = 100_000
+
+
+def _horizon(key, v):
+    if v is None:
+        return None
+    return integer(1, MAX_HORIZON, "steps per sampled demonstration")(key, v)
+
+
 def _max_norm(phi: np.ndarray) -> float:
     return float(np.linalg.norm(phi.astype(np.float64), axis=-1).max()) if phi.size else 0.0
 
@@ -93,8 +108,8 @@ class NpzEnvConfig(EnvConfig):
                                     "the expert's reward weights (d,); null: the file's true_weights or true_reward")
     tasks: list | None = opt(None, optional(_tasks), "start states per task; null: the file's, else one task per "
                              "state with P0 > 0")
-    horizon: int | None = opt(None, optional(integer(1)), "steps per sampled demonstration; null: the file's, else "
-                              "the MDP's depth, else until gamma^H <= 1e-3")
+    horizon: int | None = opt(None, _horizon, "steps per sampled demonstration (at most 100000); null: the file's, "
+                              "else the MDP's depth, else until gamma^H <= 1e-3")
 
     def build(self, *, dtype, device):
         from .tabular import TabularWorld
@@ -107,9 +122,10 @@ class NpzEnvConfig(EnvConfig):
         cached = self.__dict__.get("_cache")
         if cached is not None:
             return cached
+        unreadable = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)  # a truncated file among them
         try:
             archive = np.load(self.path, allow_pickle=False)
-        except (OSError, ValueError) as err:
+        except unreadable as err:
             fail("env.path", self.path, f"a readable .npz in torch_aitl.mdp_io's format ({type(err).__name__}: {err})")
         if not isinstance(archive, np.lib.npyio.NpzFile):
             fail("env.path", self.path, "an .npz archive (it holds a single .npy array)")
@@ -117,9 +133,9 @@ class NpzEnvConfig(EnvConfig):
             keys = set(archive.files)
             try:
                 arrays = {k: archive[k] for k in ("features", "initial", "terminal", "gamma", "true_weights",
-                                                  "true_reward", "tasks", "feature_names") if k in keys}
-            except ValueError as err:
-                fail("env.path", self.path, f"an .npz without object arrays ({err})")
+                                                  "true_reward", "tasks", "feature_names", "horizon") if k in keys}
+            except unreadable as err:
+                fail("env.path", self.path, f"a readable .npz without object arrays ({type(err).__name__}: {err})")
         missing = [k for k in ("features", "initial", "gamma") if k not in keys]
         if not ({"transitions"} <= keys or {"next_states", "next_probs"} <= keys):
             missing.append("transitions (or next_states and next_probs)")
@@ -127,6 +143,14 @@ class NpzEnvConfig(EnvConfig):
             fail("env.path", self.path, f"an .npz in torch_aitl.mdp_io's format (missing {', '.join(missing)})")
         if arrays["features"].ndim != 2:
             fail("env.path", self.path, f"`features` of shape (S, d), got {arrays['features'].shape}")
+        phi = arrays["features"]
+        if not np.issubdtype(phi.dtype, np.number) or not np.isfinite(phi).all():
+            bad = "not numbers" if not np.issubdtype(phi.dtype, np.number) else \
+                f"features[{', '.join(str(int(i)) for i in np.argwhere(~np.isfinite(phi))[0])}] = {phi[~np.isfinite(phi)][0]}"
+            fail("env.path", self.path, f"finite real `features` ({bad})")
+        g = arrays["gamma"]
+        if g.ndim != 0 or not np.issubdtype(g.dtype, np.number) or not (0.0 <= float(g) <= 1.0):
+            fail("env.path", self.path, f"a 0-d `gamma` in [0, 1], got {g.tolist()!r}")
         self.__dict__["_cache"] = arrays
         return arrays
 
@@ -153,6 +177,14 @@ class NpzEnvConfig(EnvConfig):
             fail("env.true_weights", None, f"{d} numbers: {self.path} has neither `true_weights` nor `true_reward`, "
                   "so the expert's reward must be given (env.true_weights=[...])")
         _check_tasks(self.tasks, S)
+        if self.horizon is None and "horizon" not in a and not a.get("terminal", np.zeros(0)).any():
+            gamma = float(a["gamma"])  # no terminal states: the default horizon runs until gamma^H <= 1e-3
+            default = math.inf if gamma >= 1.0 else effective_horizon(gamma)
+            if default > MAX_HORIZON:
+                took = "no end (gamma = 1)" if math.isinf(default) else f"{default} steps (until gamma^H <= 1e-3)"
+                fail("env.horizon", None, f"the steps per demonstration: {self.path} has gamma = {gamma:g}, no terminal "
+                     f"states and no `horizon`, so the default would be {took}; set env.horizon=<steps> (at most "
+                     f"{MAX_HORIZON})")
 
     def num_tasks(self) -> int:
         if self.tasks is not None:
@@ -196,7 +228,7 @@ class GymEnvConfig(EnvConfig):
     gamma: float = opt(0.99, number(0, 1, hi_open=True, what="a discount in [0, 1)"), "discount")
     features: str | None = opt(None, optional(_path), "an (S, d) .npy of state features; null: one-hot states")
     tasks: list | None = opt(None, optional(_tasks), "start states per task; null: one task per reset state")
-    horizon: int | None = opt(None, optional(integer(1)), "steps per sampled demonstration; null: the time limit")
+    horizon: int | None = opt(None, _horizon, "steps per sampled demonstration (at most 100000); null: the time limit")
     done_state: bool | None = opt(None, optional(boolean),
                                   "add an absorbing state for episode ends (null: when the environment needs one)")
     make_kwargs: dict | None = opt(None, optional(_mapping),
