@@ -340,6 +340,7 @@ class ScotConfig:
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
     device: str = opt("cpu", string, "cpu | cuda[:N]")
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "torch intra-op threads")
+    overwrite: bool = opt(False, boolean, "replace what the output directory already holds (deleted first)")
 
 
 def load_scot_config(cfg: Any) -> ScotConfig:
@@ -463,6 +464,8 @@ class Config:
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "1 is fastest at the paper's size")
     resume: str | None = opt(None, anything, "a run directory: continue its run from checkpoint.pt")
+    overwrite: bool = opt(False, boolean, "replace the run already in the run directory (its outputs are deleted "
+                          "first); without it such a directory is refused")
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)

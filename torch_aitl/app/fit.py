@@ -26,6 +26,7 @@ from ..fit import ADVICE, HISTORY_COLUMNS, FitOptions, FitResult, fit_reward
 from ..irl_benchmark import fit_evd
 from ..mdp import Tensor
 from .config import register
+from .rundir import hold_output_dir, register_resolvers
 
 __all__ = ["DEMO_FORMATS", "FitLoggingConfig", "FitAppConfig", "load_fit_config", "read_demos", "fit_horizon", "run_fit",
            "write_fit_outputs", "main"]
@@ -66,8 +67,7 @@ class FitAppConfig:
     device: str = opt("cpu", string, "cpu | cuda[:N]")
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "torch intra-op threads")
-
-
+    overwrite: bool = opt(False, boolean, "replace what the output directory already holds (deleted first)")
 
 
 # -------------------------------------------------------------------------------- outputs
@@ -360,12 +360,15 @@ def main() -> None:
 
     register()
     _register_fit()
+    register_resolvers()
 
     @hydra.main(version_base="1.3", config_path="pkg://torch_aitl.conf", config_name="fit")
     def app(cfg) -> None:
-        out_dir = HydraConfig.get().runtime.output_dir
+        hc = HydraConfig.get()
+        out_dir = hc.runtime.output_dir
         try:
             c = load_fit_config(cfg)
+            lock = hold_output_dir(out_dir, cfg, hc, overwrite=c.overwrite, what="a fit")
             torch.set_num_threads(c.threads)
             result, _ = run_fit(c, out_dir)
         except (ConfigError, ValueError, TypeError) as err:
@@ -391,6 +394,7 @@ def main() -> None:
                   f"fit.tol={c.fit.tol:g} after {result.iterations} iterations; {ADVICE}", file=sys.stderr)
             if c.fit.strict:
                 sys.exit(1)
+        lock.release()  # held while the fit wrote its directory (an exit above releases it with the process)
 
     app()
 
