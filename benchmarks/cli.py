@@ -6,7 +6,7 @@ floor that no run can go below. ``--baseline DIR`` also times the same commands 
 source tree (e.g. ``git worktree add /tmp/main main``, or ``git archive main | tar -x -C DIR``):
 the two trees alternate, repeat by repeat, so that both see the same load, and the table gives
 both medians. The CPU column is the median of user + system seconds of the command and the
-processes it waited for (the figure process among them): less sensitive to a busy machine than
+processes it waited for (the figure worker among them): less sensitive to a busy machine than
 the wall time, but a sum over processes, not a duration.
 Timings on a shared machine are noisy: compare numbers taken in the same invocation only; the
 load average is printed before and after.
@@ -41,7 +41,7 @@ COMMANDS = {
 def time_command(args: list[str], *, root: str = ROOT, repeats: int = 1, cpu: list[float] | None = None) -> list[float]:
     """Wall seconds of ``python <args>`` (``{train}``: ``root``'s train.py) run ``repeats`` times, each in a
     fresh scratch directory with ``root`` on ``PYTHONPATH``. ``cpu``, if given, gets each run's CPU
-    seconds (user + system, of the command and every process it waited for: the figure process too)."""
+    seconds (user + system, of the command and every process it waited for: the figure worker too)."""
     env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
     args = [a.replace("{train}", os.path.join(root, "train.py")) for a in args]
     times = []
