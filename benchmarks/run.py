@@ -148,14 +148,16 @@ def bench_experiment(quick: bool, repeats: int) -> Table:
     t_batched, hist = timed(batched, repeats)
     t_build, _ = timed(lambda: build_experiments(cfgs), repeats)
     t_teacher, _ = timed(per_teacher, repeats)
+    import dataclasses
+
     import torch_aitl.learners as learners_mod  # the same program with the two-step refresh (no fused pass)
 
-    fused_on = learners_mod.supports_fused
-    learners_mod.supports_fused = lambda mdp: False
+    plan = learners_mod.solver_plan
+    learners_mod.solver_plan = lambda *a, **kw: dataclasses.replace(plan(*a, **kw), fused=False)
     try:
         t_unfused, _ = timed(batched, repeats)
     finally:
-        learners_mod.supports_fused = fused_on
+        learners_mod.solver_plan = plan
     base_repeats = 1 if quick else max(1, min(3, repeats))
     t_single, single = timed(one_at_a_time, base_repeats, warmup=0)
     worst = 0.0

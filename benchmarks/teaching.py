@@ -38,7 +38,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def make_npz(path: str, n: int, gamma: float) -> None:
     """The benchmark's gridworld as an ``.npz`` for ``env=npz``."""
     from torch_aitl.envs.gridworld import make_gridworld
-    from torch_aitl.io import save_mdp
+    from torch_aitl.mdp_io import save_mdp
 
     w = make_gridworld(n, num_features=6, gamma=gamma, seed=0)
     save_mdp(path, w.mdp)

@@ -109,7 +109,7 @@ def test_fit_command_reports_evd_on_transfer_worlds(tmp_path):
     out = tmp_path / "out"
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     res = subprocess.run([sys.executable, "-m", "torch_aitl.app.fit", "env=objectworld", "env.size=6", "env.num_objects=7",
-                          f"demos={tmp_path / 'D.npz'}", "eval.transfer_worlds=2", "logging.progress=false",
+                          f"demos={tmp_path / 'D.npz'}", "fit.l2=0.1", "eval.transfer_worlds=2", "logging.progress=false",
                           "logging.tensorboard=false", "logging.figures=false", f"hydra.run.dir={out}"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=600, env={"PYTHONPATH": root, "PATH": "/usr/bin:/bin"})
     assert res.returncode == 0, res.stderr

@@ -173,6 +173,7 @@ def test_a_tabular_sweep_too_big_to_batch_runs_one_job_at_a_time(tmp_path):
     assert "one batched program" not in res.stderr + res.stdout
     for job in ("0", "1"):
         assert (sweep / job / "summary.json").exists()
-    alone = subprocess.run([sys.executable, "-c", code.replace("1.1 * 2**30", "0.5 * 2**30")], cwd=tmp_path,
+    smaller = code.replace("1.1 * 2**30", "0.5 * 2**30").replace(f"hydra.sweep.dir={sweep}", f"hydra.sweep.dir={sweep}-2")
+    alone = subprocess.run([sys.executable, "-c", smaller], cwd=tmp_path,
                            capture_output=True, text=True, timeout=300, env=ENV)
     assert alone.returncode == 2 and "GiB available" in alone.stderr  # alone too big: refused, naming runs

@@ -328,7 +328,7 @@ def run_fit(c: FitAppConfig, out_dir: str) -> tuple[FitResult, dict[str, str]]:
         if bar is not None:
             bar.close()
     evd = None
-    if not result.state_action and _knows_reward(world):
+    if fit_horizon(c, world) is None and not result.state_action and _knows_reward(world):  # EVD: discounted values
         evd = fit_evd(world, result.params, model=reward, seed=seed, transfer_worlds=c.eval.transfer_worlds)
     elif c.eval.transfer_worlds:
         raise ValueError("eval.transfer_worlds: needs a world whose true reward is known and a state reward; expected 0")
