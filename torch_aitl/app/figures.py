@@ -1,7 +1,7 @@
 """A run's figures, drawn while the run teaches where the platform allows it.
 
-:class:`FigureDrawer` starts one worker process (``concurrent.futures.ProcessPoolExecutor``) when
-a run that draws figures begins. On Linux the worker is forked: it starts with the run's imports
+:class:`FigureDrawer` starts worker processes (``concurrent.futures.ProcessPoolExecutor``) when
+a run that draws figures begins (two for a sweep's, where there are two cores). On Linux a worker is forked: it starts with the run's imports
 and imports matplotlib (:mod:`torch_aitl.app.plots`) on the other core while the run sets up and
 teaches, instead of after it. Elsewhere, or if the worker cannot start or dies, the figures are
 drawn in the run's own process; the PNG files are the same either way.
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import multiprocessing
+import os
 import signal
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -39,14 +40,17 @@ def _draw(request: Mapping[str, Any]) -> tuple[int, int]:
 class FigureDrawer:
     """Draws :func:`torch_aitl.app.plots.draw` requests, in a worker process where one can be forked."""
 
-    def __init__(self) -> None:
+    def __init__(self, figures: int = 2) -> None:
+        """``figures``: how many the run will draw (two workers draw four or more, one fewer)."""
         self._pool: ProcessPoolExecutor | None = None
         if sys.platform != "linux":  # fork is the start method that brings the run's imports along
             return
         try:
-            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"),
+            workers = max(1, min(2, os.cpu_count() or 1, figures // 2))  # a sweep's on two cores: the run only waits
+            self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
                                              initializer=_start_worker)
-            self._pool.submit(_warm_up)
+            for _ in range(workers):
+                self._pool.submit(_warm_up)
         except (OSError, RuntimeError):  # no process to be had: draw here
             self.close()
 

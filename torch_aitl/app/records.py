@@ -332,9 +332,10 @@ class TensorBoardLog:
         from torch.utils.tensorboard import SummaryWriter
 
         self.log_dir = log_dir
-        # The writer's thread flushes at most every 2 minutes (its default); the run flushes at
-        # each checkpoint instead, so that what a checkpoint records is on disk.
-        self.writer = SummaryWriter(log_dir, purge_step=purge_step)
+        # The run flushes at each checkpoint, so that what a checkpoint records is on disk.
+        # A queue that holds a block's events: with the default (10) the run waits on the writer's
+        # thread at every tenth event (measured: a third of the logging time).
+        self.writer = SummaryWriter(log_dir, purge_step=purge_step, max_queue=4096, flush_secs=3600)
 
     def write_block(self, columns: Sequence[str], steps: np.ndarray, tasks: np.ndarray, values: np.ndarray) -> None:
         """Log a block of rows: ``steps (n,)``, ``tasks (n, R)``, ``values (n, R, C)`` (NaN: not logged).

@@ -108,7 +108,8 @@ def run_many(cfgs: Sequence[DictConfig], out_dirs: Sequence[str], *, overrides: 
     _, cfgs, state = prepared
     started = time.perf_counter() if started is None else started
     typed = [load_config(c) for c in cfgs]
-    drawer = FigureDrawer() if any(c.logging.figures for c in typed) else None  # imports matplotlib meanwhile
+    drawing = sum(c.logging.figures for c in typed)
+    drawer = FigureDrawer(2 * drawing) if drawing else None  # imports matplotlib meanwhile
     try:
         return _run_many(cfgs, typed, out_dirs, state, started, {} if shared is None else shared, drawer)
     finally:
