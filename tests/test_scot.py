@@ -504,3 +504,104 @@ def test_command_line_writes_its_table_and_refuses_bad_values(tmp_path):
         run_config({"env": {"name": "car_nonlinear"}})
     with pytest.raises(ValueError, match="starts"):
         run_config({"starts": "lanes"})
+
+
+# ------------------------------------------------------------------- worlds with cycles, any env
+def cyclic_grid():
+    """A 4 x 4 gridworld with cycles (no goal), one-hot features, and weights with a strict optimum."""
+    from torch_aitl.envs import make_gridworld
+
+    g = make_gridworld(4, features="onehot", num_features=4, slip=0.1, gamma=0.9, seed=0)
+    return g.mdp, torch.tensor([1.0, -0.5, 0.2, -1.0], dtype=torch.float64)
+
+
+def test_scot_experiment_on_a_gridworld_with_cycles():
+    mdp, w = cyclic_grid()
+    assert mdp.depth is None
+    out = scot_experiment(mdp, w, horizon=12, random_sets=2, learner_iters=40)
+    res = scot(mdp, w, horizon=12)
+    assert out["set_size"] == res.picks.numel() > 0 and out["uncovered"] == res.uncovered == 0
+    implied = implied_halfspaces(mdp, res.bec, res.demos).any(0).numpy()
+    U = res.bec.unique.numpy()
+    assert all(in_cone(c, U[implied]) for c in res.bec.constraints.numpy())
+    assert 0 <= out["scot_disagreement"] <= 1 and len(out["random_disagreement"]) == 2
+    # Without a horizon: the one after which gamma^H <= 1e-3.
+    assert len(scot(mdp, w).pool[0].actions[0]) == math.ceil(math.log(1e-3) / math.log(0.9))
+
+
+def test_fit_learner_on_a_world_with_cycles_meets_its_optimality_condition():
+    """KKT of max L(lam) on the ball, with the gradient of the likelihood by autograd through soft VI:
+    either grad L = 0 inside, or grad L = c lam (c >= 0) on the sphere."""
+    from torch_aitl.demonstrations import discounted_feature_counts
+    from torch_aitl.planning import soft_value_iteration
+    from torch_aitl.scot import fit_learner
+
+    mdp, w = cyclic_grid()
+    demos = scot(mdp, w, horizon=12).demos
+    radius = 3.0
+    lam = fit_learner(mdp, demos, radius=radius, lr=0.5, iters=400)
+    assert lam.shape == (mdp.num_features,)
+    x = lam.clone().requires_grad_(True)
+    V = soft_value_iteration(mdp, x @ mdp.features_masked.T).V
+    mu = discounted_feature_counts(mdp, demos)
+    (x @ mu.T - V[demos.start_states]).mean().backward()
+    g = x.grad
+    if lam.norm() < radius * (1 - 1e-6):
+        assert g.norm() < 1e-4
+    else:
+        c = (g @ lam) / (lam @ lam)
+        assert c >= 0 and (g - c * lam).norm() < 1e-4 * max(1.0, float(g.norm()))
+
+
+def write_grid_npz(path):
+    """The 3 x 3 grid of tests/test_cli_worlds.py (cycles, slip 0.1) with its true weights."""
+    from torch_aitl.io import save_mdp
+
+    n, moves = 3, ((-1, 0), (0, 1), (1, 0), (0, -1), (0, 0))
+    T = np.zeros((n * n, 5, n * n))
+    for s in range(n * n):
+        r, c = divmod(s, n)
+        for a in range(5):
+            for b, (dr, dc) in enumerate(moves):
+                T[s, a, min(max(r + dr, 0), n - 1) * n + min(max(c + dc, 0), n - 1)] += 0.9 if a == b else 0.025
+    phi = np.zeros((n * n, 2))
+    phi[8, 0], phi[[3, 4], 1] = 1.0, 1.0
+    p0 = np.zeros(n * n)
+    p0[[0, 2, 6]] = 1 / 3
+    save_mdp(path, TabularMDP(T, phi, 0.9, p0, dtype=torch.float64))
+    with np.load(path) as f:
+        arrays = dict(f)
+    np.savez(path, **arrays, true_weights=np.array([1.0, -1.0]))
+    return path
+
+
+def test_command_line_on_an_npz_world_and_a_gym_world(tmp_path):
+    """env=npz and env=gym imply train.py's init_tasks and learner.radius: SCOT's config must take them."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from torch_aitl.envs.tabular import TabularWorld
+
+    path = write_grid_npz(tmp_path / "grid.npz")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": root}
+    base = [sys.executable, "-m", "torch_aitl.app.scot"]
+    ok = subprocess.run(base + [f"hydra.run.dir={tmp_path / 'npz'}", "env=npz", f"env.path={path}", "random_sets=1",
+                                "learner_iters=5"], env=env, capture_output=True, text=True, timeout=300)
+    assert ok.returncode == 0, ok.stderr
+    summary = json.loads((tmp_path / "npz" / "summary.json").read_text())
+    world = TabularWorld.from_npz(path)
+    res = scot(world.mdp, world.true_weights, horizon=world.horizon)
+    assert summary["set_size"] == res.picks.numel() and summary["picks"] == res.picks.tolist()
+    # A command-line value for a key SCOT does not have is still refused.
+    bad = subprocess.run(base + [f"hydra.run.dir={tmp_path / 'bad'}", "env=npz", f"env.path={path}", "init_tasks=[0]"],
+                         env=env, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "init_tasks" in bad.stderr
+    pytest.importorskip("gymnasium")
+    gym = subprocess.run(base + [f"hydra.run.dir={tmp_path / 'gym'}", "env=gym", "env.id=FrozenLake-v1"], env=env,
+                         capture_output=True, text=True, timeout=300)
+    # FrozenLake pays its reward on (s, a): not linear in the state features, refused in one line.
+    assert gym.returncode == 2 and "linear in the features" in gym.stderr
+    assert len(gym.stderr.strip().splitlines()) == 1, gym.stderr

@@ -439,7 +439,15 @@ def load_scot_config(cfg: Any) -> ScotConfig:
     if isinstance(cfg, ScotConfig):
         return cfg
     raw = _mapping_of(cfg)
-    env = _group("env", raw.pop("env", None), "car", {})
+    implied: dict = {}
+    env = _group("env", raw.pop("env", None), "car", implied)
+    # A world's option may set keys of train.py's config (IMPLIED: Hydra composes them in as a `_global_`
+    # option); SCOT has none of them. Left as implied they are dropped; set to anything else, refused below.
+    own = {f.name for f in fields(ScotConfig)}
+    for over in implied.values():
+        for k, v in over.items():
+            if k not in own and raw.get(k) == v:
+                raw.pop(k)
     top = _build(ScotConfig, raw, "")
     top.env = env
     env.check()

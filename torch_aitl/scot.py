@@ -44,6 +44,7 @@ from scipy.optimize import linprog
 
 from .config import ScotConfig
 from .demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
+from .envs.tabular import effective_horizon
 from .evaluation import feature_expectations, policy_value
 from .learners import batch_mce_irl
 from .mdp import TabularMDP, Tensor
@@ -405,9 +406,12 @@ def _default_starts(mdp: TabularMDP, starts) -> Tensor:
 
 def _default_horizon(mdp: TabularMDP, horizon: int | None) -> int:
     if horizon is None:
-        if mdp.depth is None:
-            raise ValueError("horizon: required on an MDP of unbounded depth (no terminal state within reach)")
-        return max(int(mdp.depth), 1)
+        if mdp.depth is not None:
+            return max(int(mdp.depth), 1)
+        if mdp.gamma >= 1.0:
+            raise ValueError("horizon: required on an MDP of unbounded depth at gamma = 1 (no terminal state within "
+                             "reach, no discount to truncate by)")
+        return effective_horizon(mdp.gamma)
     if int(horizon) != horizon or horizon < 1:
         raise ValueError(f"horizon: expected an integer >= 1, got {horizon!r}")
     return int(horizon)
@@ -430,7 +434,8 @@ def scot(
 
     Args:
         weights: ``(d,)`` true reward weights.
-        horizon: rollout length (default: the MDP's depth, so that every rollout ends at a terminal state).
+        horizon: rollout length (default: the MDP's depth, so that every rollout ends at a terminal state; on
+            an MDP with cycles the ``H`` with ``gamma^H <= 1e-3``, :func:`~torch_aitl.envs.tabular.effective_horizon`).
         per_start: rollouts per start state (``m`` in the paper).
         starts: ``"initial"`` (default: the support of ``mdp.initial``), ``"all"`` (every
             non-terminal state), or a tensor of state indices.
@@ -461,8 +466,9 @@ def fit_learner(
     ``gamma^horizon`` is negligible).
     """
     radius = DEFAULT_RADIUS_PER_SQRT_D * mdp.num_features**0.5 if radius is None else float(radius)
-    return batch_mce_irl(mdp, discounted_feature_counts(mdp, demos), demos.start_states, lr=lr, iters=int(iters),
-                         radius=radius)
+    # A batch of one run, (1, K, d) -> (1, d): the warm-started solves of batch_mce_irl carry a run axis.
+    mu = discounted_feature_counts(mdp, demos).unsqueeze(0)
+    return batch_mce_irl(mdp, mu, demos.start_states, lr=lr, iters=int(iters), radius=radius)[0]
 
 
 def greedy_disagreement(mdp: TabularMDP, policy: Tensor, optimal: Tensor, *, tol: float = 1e-12) -> Tensor:
@@ -598,10 +604,12 @@ def run_config(cfg, out_dir: str | None = None) -> dict:
     world = make_world(c.env, dtype=dtype, device=c.device)
     if world.true_weights is None:
         raise ValueError(f"env={c.env.name}: SCOT needs a true reward linear in the features (world.true_weights); "
-                         "this world's is not")
+                         "this world's is not (e.g. a reward paid on (s, a) or on transitions)")
     starts = c.starts if isinstance(c.starts, str) else torch.tensor(c.starts, dtype=torch.long, device=c.device)
+    # The world's own demonstration length where the MDP has cycles (an .npz may name one).
+    horizon = c.horizon if c.horizon is not None or world.mdp.depth is not None else int(world.horizon)
     t0 = time.perf_counter()
-    out = scot_experiment(world.mdp, world.true_weights.to(dtype), horizon=c.horizon, per_start=c.per_start,
+    out = scot_experiment(world.mdp, world.true_weights.to(dtype), horizon=horizon, per_start=c.per_start,
                           starts=starts, random_sets=c.random_sets, seed=c.seed, radius=c.radius,
                           learner_lr=c.learner_lr, learner_iters=c.learner_iters)
     seconds = time.perf_counter() - t0
