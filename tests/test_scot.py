@@ -605,3 +605,32 @@ def test_command_line_on_an_npz_world_and_a_gym_world(tmp_path):
     # FrozenLake pays its reward on (s, a): not linear in the state features, refused in one line.
     assert gym.returncode == 2 and "linear in the features" in gym.stderr
     assert len(gym.stderr.strip().splitlines()) == 1, gym.stderr
+
+
+def test_paper_preset_composes_to_the_papers_settings():
+    from torch_aitl.app.config import compose
+    from torch_aitl.config import load_scot_config
+
+    c = load_scot_config(compose(["experiment=scot_paper"], config_name="scot"))
+    assert (c.env.name, c.env.size, c.env.features, c.env.gamma) == ("random_grid", 9, 8, 0.95)
+    assert (c.starts, c.horizon, c.learner, c.alpha, c.birl_q, c.worlds) == ("all", 1, "birl", 100.0, "hard", 20)
+
+
+def test_run_config_over_several_worlds_with_the_birl_learner():
+    from torch_aitl.envs.random_grid import make_random_grid
+    from torch_aitl.scot import run_config
+
+    cfg = {"env": {"name": "random_grid", "size": 4, "features": 3, "seed": 5}, "starts": "all", "horizon": 1,
+           "learner": "birl", "random_sets": 2, "worlds": 2}
+    summary = run_config(cfg)
+    assert len(summary["per_world"]) == 2
+    for k, out in enumerate(summary["per_world"]):
+        world = make_random_grid(4, 3, seed=5 + k)
+        res = scot(world.mdp, world.true_weights, horizon=1, starts="all")
+        assert out["picks"] == res.picks.tolist() and out["learner"] == "birl"
+        assert 0 <= out["scot_disagreement"] <= 1
+    assert summary["mean"]["scot_disagreement"] == pytest.approx(
+        np.mean([o["scot_disagreement"] for o in summary["per_world"]]))
+    assert "| 2 |" in summary["table"]
+    with pytest.raises(ValueError, match="worlds"):
+        run_config({"worlds": 2})  # the car world has no env.seed

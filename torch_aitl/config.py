@@ -42,6 +42,7 @@ INIT_METHODS = ("newton", "lbfgs", "gradient")
 OPTIMIZERS = ("sgd", "adam")
 FIT_OPTIMIZERS = ("lbfgs", "adam", "sgd")
 DTYPES = ("float64", "float32")
+SCOT_LEARNERS = ("mce_irl", "birl")
 
 
 class ConfigError(ValueError):
@@ -421,6 +422,14 @@ class ScotConfig:
     learner_lr: float = opt(0.5, number(0, lo_open=True, what="a positive finite step size"),
                             "step size of the learner's projected gradient ascent")
     learner_iters: int = opt(1000, integer(1), "its steps")
+    learner: str = opt("mce_irl", one_of(SCOT_LEARNERS),
+                       "mce_irl: batch MCE-IRL (feature matching, for trajectories that run to their end) | birl: "
+                       "Bayesian IRL of the sets' (s, a) pairs (any length; the paper's evaluation)")
+    alpha: float = opt(100.0, number(0, lo_open=True, what="a positive finite rationality"),
+                       "learner=birl: the Boltzmann rationality (the paper's 100)")
+    birl_q: str = opt("hard", one_of(("hard", "soft")), "learner=birl: the Q of the likelihood (hard: the paper's)")
+    worlds: int = opt(1, integer(1), "run on this many worlds, env.seed, env.seed + 1, ... (env=random_grid), "
+                      "and report each and their mean")
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
     device: str = opt("cpu", string, "cpu | cuda[:N]")
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "torch intra-op threads")
@@ -451,6 +460,8 @@ def load_scot_config(cfg: Any) -> ScotConfig:
     top = _build(ScotConfig, raw, "")
     top.env = env
     env.check()
+    if top.worlds > 1 and not hasattr(env, "seed"):
+        _fail("worlds", top.worlds, f"1 with env={env.name} (more worlds are drawn by env.seed, which it has not)")
     _check_device(top.device)
     return top
 
@@ -781,3 +792,4 @@ def validate(cfg: Any) -> Config | None:
 
 
 from .envs import tabular_config  # noqa: E402,F401  (registers env=npz and env=gym; it imports this module)
+from .envs import random_grid  # noqa: E402,F401  (registers env=random_grid)

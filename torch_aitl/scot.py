@@ -45,7 +45,10 @@ from scipy.optimize import linprog
 from .config import ScotConfig
 from .demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
 from .envs.tabular import effective_horizon
-from .evaluation import feature_expectations, policy_value
+from .evaluation import policy_value
+from .birl import ALPHA as BIRL_ALPHA
+from .birl import RADIUS as BIRL_RADIUS
+from .birl import fit_birl, pair_counts, q_feature_expectations
 from .learners import batch_mce_irl
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration, value_iteration
@@ -72,6 +75,8 @@ __all__ = [
     "scot_experiment",
     "TABLE_HEADER",
     "table_row",
+    "MEAN_HEADER",
+    "mean_row",
     "run_config",
 ]
 
@@ -124,22 +129,6 @@ def hard_expert(mdp: TabularMDP, weights: Tensor, *, tie_tol: float = TIE_TOL) -
     optimal = Q >= Q.amax(-1, keepdim=True) - tie_tol * scale
     policy = optimal.to(Q.dtype) / optimal.sum(-1, keepdim=True)
     return Expert(policy=policy, optimal=optimal, Q=Q, V=res.V)
-
-
-def q_feature_expectations(mdp: TabularMDP, policy: Tensor) -> Tensor:
-    """``mu_{s,a} = phi(s) + gamma sum_s' T(s'|s,a) mu^pi(s')``: feature expectations of ``a`` then ``pi``.
-
-    Terminal states contribute nothing (masked features, value 0), so their rows are 0.
-
-    Args:
-        policy: ``(S, A)``.
-
-    Returns:
-        ``(S, A, d)``.
-    """
-    mu = feature_expectations(mdp, policy)  # (S, d)
-    nxt = mdp.expect_next(mu.T).permute(1, 2, 0)  # (d, S, A) -> (S, A, d)
-    return (mdp.features_masked[:, None, :] + mdp.gamma * nxt) * mdp.nonterminal[:, None, None]
 
 
 @dataclass
@@ -516,33 +505,55 @@ def scot_experiment(
     radius: float | None = None,
     learner_lr: float = LEARNER_LR,
     learner_iters: int = LEARNER_ITERS,
+    learner: str = "mce_irl",
+    alpha: float = BIRL_ALPHA,
+    birl_q: str = "hard",
 ) -> dict:
-    """SCOT against random teaching sets of the same size, for the batch MCE-IRL learner.
+    """SCOT against random teaching sets of the same size, for an IRL learner.
 
     Random sets are drawn uniformly without replacement from SCOT's candidate pool (one seeded
-    stream, ``seed + 1``). Each set is fitted by :func:`fit_learner` (``radius``, ``learner_lr``,
-    ``learner_iters``); all fitted learners are evaluated at once.
+    stream, ``seed + 1``). ``learner="mce_irl"``: each set is fitted by :func:`fit_learner`
+    (``radius``, ``learner_lr``, ``learner_iters``) and evaluated by its soft-optimal policy;
+    ``learner="birl"``: the sets' distinct ``(s, a)`` pairs are fitted by Bayesian IRL
+    (:func:`torch_aitl.birl.fit_birl`, rationality ``alpha``, ``birl_q`` Q, seeded by ``seed``; ``radius``
+    its ball, default 1), all at once, and evaluated by the MAP reward's optimal policy (uniform
+    over ties), as the paper's evaluation does.
 
     Returns:
-        a dict: ``set_size``, ``pool_size``, ``halfspaces`` (raw), ``unique``, ``irredundant``,
-        ``uncovered``; ``scot_disagreement``, ``scot_value_gap``; ``random_disagreement`` and
-        ``random_value_gap`` (lists, one per random set) and their ``_mean`` / ``_std``;
-        ``expert_value`` (``V*(P0)``); ``picks`` (the SCOT set's pool indices).
+        a dict: ``set_size``, ``set_pairs`` (distinct ``(s, a)`` pairs of the SCOT set),
+        ``pool_size``, ``halfspaces`` (raw), ``unique``, ``irredundant``, ``uncovered``,
+        ``scot_seconds`` (SCOT itself, without the learners); ``scot_disagreement``,
+        ``scot_value_gap``; ``random_disagreement`` and ``random_value_gap`` (lists, one per random
+        set) and their ``_mean`` / ``_std``; ``expert_value`` (``V*(P0)``); ``picks`` (the SCOT
+        set's pool indices); ``learner``.
     """
+    import time
+
+    if learner not in ("mce_irl", "birl"):
+        raise ValueError(f"learner: expected 'mce_irl' or 'birl', got {learner!r}")
     if int(random_sets) != random_sets or random_sets < 0:
         raise ValueError(f"random_sets: expected an integer >= 0, got {random_sets!r}")
     w = _check_weights(mdp, weights)
+    t0 = time.perf_counter()
     res = scot(mdp, w, horizon=horizon, per_start=per_start, starts=starts, seed=seed)
+    scot_seconds = time.perf_counter() - t0
     K, N = int(res.picks.numel()), len(res.pool)
     if K == 0:
         raise ValueError("scot_experiment: the expert's class has no half-space (every action is optimal in every "
                          "state the candidates visit): there is nothing to teach; expected a reward with a strict optimum")
     gen = torch.Generator(device=mdp.device).manual_seed(int(seed) + 1)
     sets = [res.picks] + [torch.randperm(N, generator=gen, device=mdp.device)[:K] for _ in range(int(random_sets))]
-    fit = dict(radius=radius, lr=learner_lr, iters=learner_iters)
-    # One fit per set: batch_mce_irl batches runs only when they share their start states.
-    lam = torch.stack([fit_learner(mdp, res.pool[idx], **fit) for idx in sets])  # (1 + n, d)
-    gaps, policy = value_gap(mdp, lam, w, res.bec.expert.V)
+    pairs = [pair_counts(mdp, res.pool[idx], unique=True) for idx in sets]
+    if learner == "birl":
+        lam = fit_birl(mdp, torch.stack(pairs), alpha=alpha, q=birl_q, seed=seed,
+                       radius=BIRL_RADIUS if radius is None else radius)  # (1 + n, d), one batch
+        policy = value_iteration(mdp, lam @ mdp.features_masked.T).policy
+        gaps = (res.bec.expert.V - policy_value(mdp, policy, w @ mdp.features_masked.T)) @ mdp.initial
+    else:
+        fit = dict(radius=radius, lr=learner_lr, iters=learner_iters)
+        # One fit per set: batch_mce_irl batches runs only when they share their start states.
+        lam = torch.stack([fit_learner(mdp, res.pool[idx], **fit) for idx in sets])  # (1 + n, d)
+        gaps, policy = value_gap(mdp, lam, w, res.bec.expert.V)
     dis = greedy_disagreement(mdp, policy, res.bec.expert.optimal)
     rd, rg = dis[1:], gaps[1:]
 
@@ -553,7 +564,10 @@ def scot_experiment(
 
     out = {
         "set_size": K,
+        "set_pairs": int(pairs[0].sum()),
         "pool_size": N,
+        "scot_seconds": scot_seconds,
+        "learner": learner,
         "halfspaces": int(res.bec.raw.vectors.shape[0]),
         "unique": int(res.bec.unique.shape[0]),
         "irredundant": int(res.bec.essential.sum()),
@@ -572,25 +586,45 @@ def scot_experiment(
 
 # ---------------------------------------------------------------------------------- command line
 
-TABLE_HEADER = ("| world | pool | half-spaces raw/unique/irredundant | pool size | SCOT set | SCOT disagree "
-                "| random disagree | SCOT value gap | random value gap | V*(P0) | s |\n"
-                "|---|---|---|---|---|---|---|---|---|---|---|")
+TABLE_HEADER = ("| world | pool | half-spaces raw/unique/irredundant | pool size | SCOT set | (s, a) pairs | learner "
+                "| SCOT disagree | random disagree | SCOT value gap | random value gap | V*(P0) | SCOT s | s |\n"
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def table_row(label: str, starts, out: dict, seconds: float) -> str:
     """One Markdown row of :data:`TABLE_HEADER` for :func:`scot_experiment`'s ``out``."""
     pool = starts if isinstance(starts, str) else f"{len(starts)} states"
     return (f"| {label} | {pool} | {out['halfspaces']}/{out['unique']}/{out['irredundant']} | {out['pool_size']} "
-            f"| {out['set_size']} | {out['scot_disagreement']:.3f} "
+            f"| {out['set_size']} | {out['set_pairs']} | {out['learner']} | {out['scot_disagreement']:.3f} "
             f"| {out['random_disagreement_mean']:.3f} +- {out['random_disagreement_std']:.3f} "
             f"| {out['scot_value_gap']:.2e} | {out['random_value_gap_mean']:.2e} +- {out['random_value_gap_std']:.1e} "
-            f"| {out['expert_value']:.4f} | {seconds:.1f} |")
+            f"| {out['expert_value']:.4f} | {out['scot_seconds']:.2f} | {seconds:.1f} |")
+
+
+MEAN_HEADER = ("| worlds | (s, a) pairs | SCOT s | SCOT incorrect actions | random incorrect actions "
+               "| SCOT value gap | random value gap |\n|---|---|---|---|---|---|---|")
+
+
+def mean_row(outs: list[dict]) -> str:
+    """One Markdown row of :data:`MEAN_HEADER`: means over worlds +- their standard errors (the random
+    sets' numbers first averaged within each world)."""
+    def ms(key: str, scale: float = 1.0, fmt: str = ".3f") -> str:
+        x = np.array([o[key] for o in outs], dtype=np.float64) * scale
+        se = x.std(ddof=1) / np.sqrt(len(x)) if len(x) > 1 else 0.0
+        return f"{x.mean():{fmt}} +- {se:{fmt}}"
+
+    return (f"| {len(outs)} | {ms('set_pairs', fmt='.2f')} | {ms('scot_seconds', fmt='.2f')} "
+            f"| {ms('scot_disagreement', 100, '.2f')} % | {ms('random_disagreement_mean', 100, '.2f')} % "
+            f"| {ms('scot_value_gap', fmt='.3g')} | {ms('random_value_gap_mean', fmt='.3g')} |")
 
 
 def run_config(cfg, out_dir: str | None = None) -> dict:
     """:func:`scot_experiment` on the world of ``cfg`` (a :class:`~torch_aitl.config.ScotConfig` or anything
-    :func:`~torch_aitl.config.load_scot_config` reads); writes ``summary.json`` and ``table.md`` into
-    ``out_dir`` when given. Returns the summary (the experiment's numbers, the world and the config)."""
+    :func:`~torch_aitl.config.load_scot_config` reads), or on ``worlds`` worlds (``env.seed`` counted
+    up); writes ``summary.json`` and ``table.md`` into ``out_dir`` when given. Returns the summary
+    (the experiment's numbers, the world and the config; with ``worlds > 1`` the first world's
+    numbers, every world's under ``per_world`` and the means under ``mean``), whose ``table`` is
+    ``table.md``'s text."""
     import dataclasses
     import json
     import os
@@ -601,25 +635,39 @@ def run_config(cfg, out_dir: str | None = None) -> dict:
 
     c = load_scot_config(cfg)
     dtype = {"float64": torch.float64, "float32": torch.float32}[c.dtype]
-    world = make_world(c.env, dtype=dtype, device=c.device)
-    if world.true_weights is None:
-        raise ValueError(f"env={c.env.name}: SCOT needs a true reward linear in the features (world.true_weights); "
-                         "this world's is not (e.g. a reward paid on (s, a) or on transitions)")
     starts = c.starts if isinstance(c.starts, str) else torch.tensor(c.starts, dtype=torch.long, device=c.device)
-    # The world's own demonstration length where the MDP has cycles (an .npz may name one).
-    horizon = c.horizon if c.horizon is not None or world.mdp.depth is not None else int(world.horizon)
-    t0 = time.perf_counter()
-    out = scot_experiment(world.mdp, world.true_weights.to(dtype), horizon=horizon, per_start=c.per_start,
-                          starts=starts, random_sets=c.random_sets, seed=c.seed, radius=c.radius,
-                          learner_lr=c.learner_lr, learner_iters=c.learner_iters)
-    seconds = time.perf_counter() - t0
-    label = f"{c.env.name}" + (f" layout {c.env.layout_seed}" if hasattr(c.env, "layout_seed") else "")
-    summary = {**out, "seconds": seconds, "world": label, "states": world.mdp.num_states,
-               "config": {**dataclasses.asdict(c), "env": dataclasses.asdict(c.env)}}
+    per_world, rows = [], []
+    for k in range(c.worlds):
+        env = c.env if k == 0 else dataclasses.replace(c.env, seed=c.env.seed + k)
+        world = make_world(env, dtype=dtype, device=c.device)
+        if world.true_weights is None:
+            raise ValueError(f"env={c.env.name}: SCOT needs a true reward linear in the features (world.true_weights); "
+                             "this world's is not (e.g. a reward paid on (s, a) or on transitions)")
+        # The world's own demonstration length where the MDP has cycles (an .npz may name one).
+        horizon = c.horizon if c.horizon is not None or world.mdp.depth is not None else int(world.horizon)
+        t0 = time.perf_counter()
+        out = scot_experiment(world.mdp, world.true_weights.to(dtype), horizon=horizon, per_start=c.per_start,
+                              starts=starts, random_sets=c.random_sets, seed=c.seed, radius=c.radius,
+                              learner_lr=c.learner_lr, learner_iters=c.learner_iters, learner=c.learner,
+                              alpha=c.alpha, birl_q=c.birl_q)
+        seconds = time.perf_counter() - t0
+        label = f"{env.name}" + (f" layout {env.layout_seed}" if hasattr(env, "layout_seed") else "") + \
+            (f" seed {env.seed}" if hasattr(env, "seed") else "")
+        per_world.append({**out, "seconds": seconds, "world": label, "states": world.mdp.num_states})
+        rows.append(table_row(label, c.starts, out, seconds))
+    table = TABLE_HEADER + "\n" + "\n".join(rows) + "\n"
+    if c.worlds > 1:
+        table += "\n" + MEAN_HEADER + "\n" + mean_row(per_world) + "\n"
+    summary = {**per_world[0], "config": {**dataclasses.asdict(c), "env": dataclasses.asdict(c.env)}, "table": table}
+    if c.worlds > 1:
+        summary.update(per_world=per_world, seconds=sum(w["seconds"] for w in per_world),
+                       mean={k: float(np.mean([w[k] for w in per_world])) for k in
+                             ("set_pairs", "scot_seconds", "scot_disagreement", "random_disagreement_mean",
+                              "scot_value_gap", "random_value_gap_mean")})
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
         with open(os.path.join(out_dir, "summary.json"), "w") as f:
             json.dump(summary, f, indent=2)
         with open(os.path.join(out_dir, "table.md"), "w") as f:
-            f.write(TABLE_HEADER + "\n" + table_row(label, c.starts, out, seconds) + "\n")
+            f.write(table)
     return summary

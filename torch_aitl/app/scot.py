@@ -1,6 +1,7 @@
 """``aitl-scot`` (``python -m torch_aitl.app.scot``): SCOT on a world of the ``env`` group, from the command line.
 
-``aitl-scot [env=car env.layout_seed=1] [starts=all] [random_sets=10] ...`` runs
+``aitl-scot [env=car env.layout_seed=1] [starts=all] [random_sets=10] ...`` (presets:
+``experiment=scot_paper``, the paper's table) runs
 :func:`torch_aitl.scot.run_config` (keys: :class:`~torch_aitl.config.ScotConfig`; ``-m`` sweeps,
 e.g. ``-m env.layout_seed=0,1,2``) and writes ``summary.json`` and ``table.md``.
 """
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from ..scot import TABLE_HEADER, run_config, table_row
+from ..scot import run_config
 from .config import register
 
 __all__ = ["main"]
@@ -27,7 +28,7 @@ def main() -> None:
 
     register()
 
-    @hydra.main(version_base="1.3", config_path=None, config_name="scot_config")
+    @hydra.main(version_base="1.3", config_path="pkg://torch_aitl.conf", config_name="scot")
     def app(cfg) -> dict:
         try:
             c = load_scot_config(cfg)
@@ -37,8 +38,7 @@ def main() -> None:
         except (ConfigError, ValueError) as err:
             print(f"error: {err}", file=sys.stderr)
             sys.exit(2)
-        print(TABLE_HEADER)
-        print(table_row(summary["world"], c.starts, summary, summary["seconds"]))
+        print(summary["table"], end="")
         print(f"written: {out_dir}/summary.json, table.md")
         return summary
 
