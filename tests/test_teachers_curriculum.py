@@ -78,6 +78,51 @@ def test_aggregate_start_ranks_start_states_by_the_sum_of_ratios_and_teaches_the
         assert float(choice.extras["difficulty"][r]) == pytest.approx(math.log(total[best]), rel=1e-10)
 
 
+def test_cur_l_by_start_sums_the_rollouts_minus_log_likelihoods_as_the_authors():
+    """Cur-L with aggregate=start: sum over the start's rollouts of -log P(xi | pi_t) (not log sum 1 / P)."""
+    M = 2
+    exp = _exp(variant="learner", aggregate="start")
+    exp.step()
+    choice = exp.teacher.choose(exp.learner, exp.t + 1)
+    K = exp.teacher.ctx.start_states.tolist()
+    for r, rows in enumerate(_reference_pool(exp, M)):
+        pi = exp.learner.stats.policy[r]
+        total = {s: 0.0 for s in K}
+        for s, states, actions, _ in rows:
+            total[s] -= _log_lik(pi, states, actions)
+        best = max(K, key=lambda s: total[s])
+        assert int(choice.starts[r]) == best
+        assert float(choice.extras["difficulty"][r]) == pytest.approx(total[best], rel=1e-10)
+
+
+def test_hard_optimal_expert_in_the_ratio():
+    """expert=optimal: log pi^E is the hard-optimal policy of the true reward (value iteration written here)."""
+    import numpy as np
+
+    M = 2
+    exp = _exp(aggregate="demo", expert="optimal")
+    choice = exp.teacher.choose(exp.learner, 1)
+    mdp = exp.teacher.ctx.mdp
+    T = mdp.dense_transitions().numpy()
+    r = exp.target.true_reward.numpy() * mdp.nonterminal.numpy()
+    V = np.zeros(mdp.num_states)
+    for _ in range(mdp.depth + 1):  # bounded depth: exact after depth backups
+        V = np.where(mdp.terminal.numpy(), 0.0, (r[:, None] + mdp.gamma * T @ V).max(1))
+    Q = r[:, None] + mdp.gamma * T @ V
+    best_set = Q >= Q.max(1, keepdims=True) - 1e-9 * np.maximum(1, np.abs(Q).max(1, keepdims=True))
+    hard = best_set / best_set.sum(1, keepdims=True)
+    tiny = torch.finfo(torch.float64).tiny
+    for run, rows in enumerate(_reference_pool(exp, M)):
+        pi = exp.learner.stats.policy[run]
+        scores = [sum(math.log(max(hard[s, a], tiny)) for s, a in zip(st, ac)) - _log_lik(pi, st, ac)
+                  for _, st, ac, _ in rows]
+        j = max(range(len(scores)), key=lambda k: scores[k])
+        assert int(choice.starts[run]) == rows[j][0]
+        assert float(choice.extras["difficulty"][run]) == pytest.approx(scores[j], rel=1e-10)
+    with pytest.raises(ConfigError, match="teacher.expert"):
+        load_config({"teacher": {"name": "curriculum", "expert": "soft"}})
+
+
 def test_a_learner_that_is_the_expert_finds_every_demonstration_equally_hard_under_cur_only():
     exp = _exp()
     teacher = exp.teacher

@@ -28,6 +28,7 @@ __all__ = [
     "RewardConfig",
     "LinearRewardConfig", "NeuralRewardConfig", "FitConfig", "ExpertConfig", "MetricsConfig", "LoggingConfig",
     "ENVS", "TEACHERS", "REWARDS", "SCHEDULES", "FEEDBACKS", "CURRICULUM_VARIANTS", "CURRICULUM_AGGREGATES",
+    "CURRICULUM_EXPERTS",
     "EXPERTS", "OPTIMIZERS", "FIT_OPTIMIZERS", "INIT_METHODS",
     "DTYPES", "TEACHER_PRESETS", "ScotConfig", "load_config", "load_scot_config", "validate", "register_env",
     "group_defaults",
@@ -37,6 +38,7 @@ SCHEDULES = ("constant", "inv_sqrt", "inv_t")
 FEEDBACKS = ("omniscient", "rollouts")
 CURRICULUM_VARIANTS = ("cur", "learner")
 CURRICULUM_AGGREGATES = ("demo", "start")
+CURRICULUM_EXPERTS = ("target", "optimal")
 EXPERTS = ("soft", "optimal")
 INIT_METHODS = ("newton", "lbfgs", "gradient")
 OPTIMIZERS = ("sgd", "adam")
@@ -374,12 +376,16 @@ class CurriculumConfig(TeacherConfig):
 
     name: str = opt("curriculum", string, "the curriculum teacher (reads only pi_t)")
     variant: str = opt("cur", one_of(CURRICULUM_VARIANTS),
-                       "cur: sum log pi^E - log pi_t (the paper's CUR); learner: sum -log pi_t (Cur-L, no expert policy)")
+                       "cur: sum log pi^E - log pi_t (the paper's CUR); learner: sum -log pi_t (Cur-L, no expert policy; "
+                       "aggregate=start sums it over the start's rollouts, as the authors)")
     aggregate: str = opt("start", one_of(CURRICULUM_AGGREGATES),
                          "start: the start state whose rollouts' ratios sum highest, taught by the expert's exact "
                          "mu^{pi^E, s} (the authors' car-world code); demo: the best rollout itself (an argmax over "
                          "samples picks the rarest ones: docs/teachers.md)")
     demos_per_start: int = opt(5, integer(1), "M expert rollouts per start state (per run): the pool")
+    expert: str = opt("target", one_of(CURRICULUM_EXPERTS),
+                      "the pi^E of the ratio: target (the experiment's expert) | optimal (the hard-optimal policy of "
+                      "the true reward, for any reward model: the authors')")
 
 
 @dataclass

@@ -35,10 +35,13 @@ import numpy as np
 import torch
 
 from .demonstrations import Demonstrations, inverse_cdf, sample_feature_counts
-from .config import CURRICULUM_AGGREGATES, CURRICULUM_VARIANTS, AssistiveConfig, CurriculumConfig, SyntheticConfig
+from .config import (
+    CURRICULUM_AGGREGATES, CURRICULUM_EXPERTS, CURRICULUM_VARIANTS, AssistiveConfig, CurriculumConfig, SyntheticConfig,
+)
 from .evaluation import occupancy_from, start_occupancies
 from .learners import Learner, LinearWarmStart, learning_rate, project_ball
 from .mdp import TabularMDP, Tensor
+from .planning import value_iteration
 from .targets import Target
 
 __all__ = [
@@ -485,11 +488,15 @@ class CurriculumTeacher(Teacher):
 
     Args:
         variant: ``"cur"`` | ``"learner"``.
-        aggregate: ``"demo"`` gives the argmax rollout; ``"start"`` scores each start state by the
-            ``logsumexp`` of its rollouts' scores (the sum of the ratios, as the authors' car-world
-            code) and teaches the expert's exact ``mu^{pi^E, s}`` from the best one.
+        aggregate: ``"demo"`` gives the argmax rollout; ``"start"`` scores each start state by its
+            rollouts together and teaches the expert's exact ``mu^{pi^E, s}`` from the best one, as
+            the authors' car-world code: CUR by the sum of the ratios (``logsumexp`` of the log
+            scores), Cur-L by the sum of the rollouts' ``-log pi_t`` (their scores summed).
         demos_per_start: ``M`` expert rollouts per candidate start state and run (the pool; the
             same draws as the assistive teacher's with the same ``demos_per_start``).
+        expert: the ``pi^E`` of the ratio: ``"target"`` (the target's expert, soft or hard as
+            ``expert.kind``) or ``"optimal"`` (the hard-optimal policy of the world's true reward,
+            uniform over ties, whatever the expert and the reward model: the authors' ratio).
 
     Per step: one gather and one sum over the ``(R, K M, H)`` pool (:func:`trajectory_log_likelihood`).
     Extras: ``difficulty``, the chosen score.
@@ -500,8 +507,11 @@ class CurriculumTeacher(Teacher):
 
     def __init__(self, ctx: TeachingContext, variant: str = CurriculumConfig.variant,
                  aggregate: str = CurriculumConfig.aggregate,
-                 demos_per_start: int = CurriculumConfig.demos_per_start) -> None:
+                 demos_per_start: int = CurriculumConfig.demos_per_start,
+                 expert: str = CurriculumConfig.expert) -> None:
         super().__init__(ctx)
+        if expert not in CURRICULUM_EXPERTS:
+            raise ValueError(f"teacher.expert: unknown {expert!r}; expected one of {CURRICULUM_EXPERTS}")
         if variant not in CURRICULUM_VARIANTS:
             raise ValueError(f"teacher.variant: unknown {variant!r}; expected one of {CURRICULUM_VARIANTS}")
         if aggregate not in CURRICULUM_AGGREGATES:
@@ -513,7 +523,11 @@ class CurriculumTeacher(Teacher):
         (self._sa, lengths), self.mu_pool, self.rho_pool = self._expert_pool(demos_per_start, trajectories=True)
         self._mask = torch.arange(ctx.horizon, device=lengths.device) < lengths.unsqueeze(-1)  # (R, P, H)
         # The expert does not change: its log-likelihood of every candidate, once.
-        log_e = _log(ctx.target.expert_policy).expand(R, -1, -1)
+        pi_e = ctx.target.expert_policy
+        if expert == "optimal":
+            r = ctx.target.true_reward
+            pi_e = value_iteration(mdp, r, state_action=r.dim() == 2).policy
+        log_e = _log(pi_e).expand(R, -1, -1)
         self._ell_expert = trajectory_log_likelihood(log_e, self._sa, self._mask)  # (R, P)
         if aggregate == "start":
             self._mu_start = ctx.target.mu_expert[K]  # (K, d)
@@ -538,7 +552,8 @@ class CurriculumTeacher(Teacher):
             k, m = best // M, best % M
             rho = None if self.rho_pool is None else self.rho_pool[rows, k, m]
             return Choice(K[k], self.mu_pool[rows, k, m], {"difficulty": score[rows, k, m]}, rho_xi=rho)
-        agg = torch.logsumexp(score, -1)  # (R, K): log of the sum of the ratios
+        # (R, K): CUR, log of the sum of the ratios; Cur-L, the sum of -log pi_t.
+        agg = torch.logsumexp(score, -1) if self.variant == "cur" else score.sum(-1)
         k = agg.argmax(-1)
         rho = None if self._rho_start is None else self._rho_start[k]
         return Choice(K[k], self._mu_start[k], {"difficulty": agg[rows, k]}, rho_xi=rho)
