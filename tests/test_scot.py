@@ -634,3 +634,11 @@ def test_run_config_over_several_worlds_with_the_birl_learner():
     assert "| 2 |" in summary["table"]
     with pytest.raises(ValueError, match="worlds"):
         run_config({"worlds": 2})  # the car world has no env.seed
+
+
+def test_of_equivalent_halfspaces_the_later_stays():
+    """With e1 and -e1 kept (w_1 = 0), (1, 1)/sqrt2 and (-1, 1)/sqrt2 both say w_2 >= 0: the first is
+    tested while the later still implies it, so it goes (as Brown's code)."""
+    r = 1 / math.sqrt(2)
+    keep = remove_redundant(torch.tensor([[1.0, 0], [-1, 0], [r, r], [-r, r]], dtype=torch.float64))
+    assert keep.tolist() == [True, True, False, True]

@@ -16,8 +16,9 @@ demonstration ``xi`` implies the half-spaces of the ``(s, a)`` pairs it contains
 3. picks candidates by greedy set cover (:func:`greedy_set_cover`) until every irredundant
    half-space that some candidate implies is implied by a pick.
 
-:func:`scot` runs the three steps; :func:`scot_experiment` also fits the batch MCE-IRL learner on
-the SCOT set and on random sets of the same size and measures both. ``aitl-scot`` (:mod:`torch_aitl.app.scot`) runs :func:`scot_experiment` on any world of the
+:func:`scot` runs the three steps; :func:`scot_experiment` also fits an IRL learner (batch MCE-IRL,
+or Bayesian IRL of the sets' ``(s, a)`` pairs: :mod:`torch_aitl.birl`) on the SCOT set and on random
+sets of the same size and measures both. ``aitl-scot`` (:mod:`torch_aitl.app.scot`) runs :func:`scot_experiment` on any world of the
 ``env`` config group and writes ``summary.json`` and ``table.md`` into its output directory.
 
 Choices the paper leaves open
@@ -30,7 +31,8 @@ are listed in ``docs/teachers.md`` (section SCOT) and tested in ``tests/test_sco
   features cannot tell apart, up to rounding) is dropped: it constrains nothing;
 * redundancy: half-space ``i`` is redundant when ``min a_i . w`` subject to the other remaining
   half-spaces and ``a_i . w >= -1`` is ``>= -lp_tol``; they are tested one at a time in order and
-  a redundant one is removed before the next test (so of two equivalent ones the later goes);
+  a redundant one is removed before the next test (so of two equivalent ones the first, tested while the
+  later is still there, goes, and the later stays);
 * set cover ties go to the lowest candidate index; candidates that cover nothing new end it.
 """
 
@@ -217,7 +219,9 @@ def remove_redundant(unit: Tensor, *, tol: float = LP_TOL) -> Tensor:
     ``min_w unit[i] . w  s.t.  unit[j] . w >= 0 (j kept, j != i),  unit[i] . w >= -1``
     has minimum ``>= -tol`` (without the last row the LP is unbounded exactly when ``i`` is
     needed). Tested in order; a redundant one is removed before the next test, so of equivalent
-    half-spaces the first stays. Rows must be deduplicated first (:func:`deduplicate`).
+    half-spaces the later stays (the first is tested while the later still implies it: on
+    ``[e1, -e1, (1, 1)/sqrt2, (-1, 1)/sqrt2]`` the result is ``[T, T, F, T]``). Rows must be
+    deduplicated first (:func:`deduplicate`).
 
     Args:
         unit: ``(U, d)``.
