@@ -555,7 +555,7 @@ def test_fit_learner_on_a_world_with_cycles_meets_its_optimality_condition():
 
 def write_grid_npz(path):
     """The 3 x 3 grid of tests/test_cli_worlds.py (cycles, slip 0.1) with its true weights."""
-    from torch_aitl.io import save_mdp
+    from torch_aitl.mdp_io import save_mdp
 
     n, moves = 3, ((-1, 0), (0, 1), (1, 0), (0, -1), (0, 0))
     T = np.zeros((n * n, 5, n * n))

@@ -44,15 +44,15 @@ import numpy as np
 import torch
 from scipy.optimize import linprog
 
+from .birl import ALPHA as BIRL_ALPHA
+from .birl import RADIUS as BIRL_RADIUS
+from .birl import fit_birl, pair_counts, q_feature_expectations
 from .config import ScotConfig
 from .demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
 from .envs.tabular import effective_horizon
 from .evaluation import policy_value
-from .birl import ALPHA as BIRL_ALPHA
-from .birl import RADIUS as BIRL_RADIUS
-from .birl import fit_birl, pair_counts, q_feature_expectations
 from .learners import batch_mce_irl
-from .mdp import TabularMDP, Tensor
+from .mdp import DTYPES, TabularMDP, Tensor
 from .planning import soft_value_iteration, value_iteration
 
 __all__ = [
@@ -638,7 +638,7 @@ def run_config(cfg, out_dir: str | None = None) -> dict:
     from .envs import make_world
 
     c = load_scot_config(cfg)
-    dtype = {"float64": torch.float64, "float32": torch.float32}[c.dtype]
+    dtype = DTYPES[c.dtype]
     starts = c.starts if isinstance(c.starts, str) else torch.tensor(c.starts, dtype=torch.long, device=c.device)
     per_world, rows = [], []
     for k in range(c.worlds):

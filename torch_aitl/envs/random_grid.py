@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..config import EnvConfig, integer, number, opt, register_env, string
+from ..checks import integer, number, opt, string
+from ..config import EnvConfig, register_env
 
 __all__ = ["RandomGridEnvConfig", "make_random_grid"]
 
