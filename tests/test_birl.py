@@ -165,3 +165,31 @@ def test_bad_input():
         fit_birl(mdp, torch.zeros(5, 3, dtype=torch.float64))
     with pytest.raises(ValueError, match="restarts"):
         fit_birl(mdp, C, restarts=0)
+
+
+def test_fit_command_with_irl_birl_on_one_step_demonstrations(tmp_path):
+    """aitl-fit irl=birl: BIRL of an .npz's demonstrations; the weights it writes are fit_birl's."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from torch_aitl.demonstrations import save_demonstrations
+    from torch_aitl.envs.random_grid import make_random_grid
+    from torch_aitl.mdp_io import save_mdp
+    from torch_aitl.scot import scot
+
+    world = make_random_grid(4, 3, gamma=0.9, seed=1)
+    save_mdp(tmp_path / "grid.npz", world.mdp)
+    demos = scot(world.mdp, world.true_weights, horizon=1, starts="all").pool
+    save_demonstrations(tmp_path / "demos.npz", demos)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run([sys.executable, "-m", "torch_aitl.app.fit", f"hydra.run.dir={tmp_path / 'out'}", "env=npz",
+                          f"env.path={tmp_path / 'grid.npz'}", f"demos={tmp_path / 'demos.npz'}", "irl=birl",
+                          "logging.progress=false", "logging.tensorboard=false", "logging.figures=false"],
+                         env={**os.environ, "PYTHONPATH": root}, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    with np.load(tmp_path / "out" / "reward.npz") as f:
+        weights = torch.as_tensor(f["weights"])
+    torch.testing.assert_close(weights, fit_birl(world.mdp, pair_counts(world.mdp, demos)))
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["options"]["irl"] == "birl"

@@ -40,7 +40,7 @@ from .planning import soft_value_iteration, value_iteration
 
 __all__ = ["Q_KINDS", "ALPHA", "RADIUS", "ITERS", "INNER", "RESTARTS", "CANDIDATES", "STEP", "pair_counts", "q_feature_expectations",
            "hard_policy_iteration", "q_values",
-           "log_likelihood_and_gradient", "fit_birl"]
+           "log_likelihood_and_gradient", "fit_birl", "fit_birl_reward"]
 
 #: ``q=`` options: the optimal action values (the paper's) or the soft ones.
 Q_KINDS = ("hard", "soft")
@@ -255,3 +255,32 @@ def fit_birl(mdp: TabularMDP, counts: Tensor, *, alpha: float = ALPHA, q: str = 
     best, best_ll = torch.where(better.unsqueeze(-1), lam, best), torch.where(better, ll, best_ll)
     pick = best_ll.argmax(-1, keepdim=True)  # (..., 1)
     return best.gather(-2, pick.unsqueeze(-1).expand(*batch, 1, d)).squeeze(-2)
+
+
+def fit_birl_reward(mdp: TabularMDP, demos: Demonstrations, *, alpha: float = ALPHA, q: str = "hard",
+                    radius: float = RADIUS, unique: bool = False, seed: int = 0):
+    """:func:`fit_birl` on the ``(s, a)`` pairs of ``demos``, as a :class:`~torch_aitl.fit.FitResult` (the
+    fit command's ``irl=birl``): ``weights (d,)``, the reward ``(S,)``, its optimal policy (uniform
+    over ties), and one history row whose ``log_likelihood`` is the BIRL log-likelihood per pair
+    (``objective`` the same; ``mu_gap`` the gap of the fitted policy's feature expectations from
+    the demonstrations' starts to their counts, for comparison with MCE-IRL; ``grad_norm`` the
+    norm of the per-pair gradient at the MAP)."""
+    import time
+
+    from .demonstrations import discounted_feature_counts
+    from .fit import FitResult
+
+    t0 = time.perf_counter()
+    C = pair_counts(mdp, demos, unique=unique)
+    lam = fit_birl(mdp, C, alpha=alpha, q=q, radius=radius, seed=seed)
+    ll, g, _ = log_likelihood_and_gradient(mdp, lam, C, alpha=alpha, q=q)
+    n = float(C.sum())
+    policy = value_iteration(mdp, lam @ mdp.features_masked.T).policy
+    mu_demo = discounted_feature_counts(mdp, demos).mean(0)
+    mu_fit = feature_expectations(mdp, policy)[demos.start_states].mean(0)
+    row = {"iteration": 0, "objective": float(ll) / n, "log_likelihood": float(ll) / n,
+           "mu_gap": float((mu_demo - mu_fit).norm()), "grad_norm": float(g.norm()) / n}
+    return FitResult(params=lam, weights=lam, reward=lam @ mdp.features_masked.T, policy=policy, state_action=False,
+                     mu_demo=mu_demo, mu_fit=mu_fit, history=[row], converged=True, iterations=ITERS,
+                     options={"irl": "birl", "alpha": float(alpha), "q": q, "radius": float(radius), "seed": int(seed)},
+                     seconds=time.perf_counter() - t0)

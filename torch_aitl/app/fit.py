@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..checks import ConfigError, boolean, fail, integer, mapping_of, one_of, opt, string
+from ..checks import ConfigError, boolean, fail, integer, mapping_of, number, one_of, opt, string
 from ..config import DTYPES, NeuralRewardConfig, build_section, check_device, load_group
 from ..envs.tabular_config import NpzEnvConfig, required
 from ..fit import HISTORY_COLUMNS, FitOptions, FitResult, fit_reward
@@ -48,6 +48,9 @@ class FitAppConfig:
     demos: str = opt("???", required("the demonstrations' .npz, as save_demonstrations writes it (demos=D.npz)"),
                      "states (N, H+1), actions (N, H), lengths (N,) (mandatory)")
     fit: FitOptions = field(default_factory=FitOptions)
+    irl: str = opt("mce_irl", one_of(("mce_irl", "birl")), "mce_irl: the fit section's MCE-IRL | birl: Bayesian IRL "
+                   "of the demonstrations' (s, a) pairs (torch_aitl.birl; linear state rewards, any length)")
+    alpha: float = opt(100.0, number(0, lo_open=True, what="a positive finite rationality"), "irl=birl: rationality")
     logging: FitLoggingConfig = field(default_factory=FitLoggingConfig)
     device: str = opt("cpu", string, "cpu | cuda[:N]")
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
@@ -242,6 +245,15 @@ def run_fit(c: FitAppConfig, out_dir: str) -> tuple[FitResult, dict[str, str]]:
                 bar.update(1)
             bar.set_postfix(grad_norm=f"{row['grad_norm']:.2e}", ll=f"{row['log_likelihood']:.4g}")
 
+    if c.irl == "birl":  # Bayesian IRL (torch_aitl/birl.py): linear state rewards only
+        if c.reward.neural or c.fit.state_action:
+            raise ConfigError("irl=birl is invalid with a reward network or fit.state_action=true; expected "
+                              "reward=linear fit.state_action=false (a linear state reward)")
+        from ..birl import fit_birl_reward
+
+        result = fit_birl_reward(world.mdp, demos, alpha=c.alpha)
+        return result, write_fit_outputs(out_dir, result, world, tensorboard=c.logging.tensorboard,
+                                         figure=c.logging.figures)
     try:
         result = fit_reward(world.mdp, demos, reward=reward, state_action=c.fit.state_action, features=features,
                             optimizer=c.fit.optimizer, l2=c.fit.l2, tol=c.fit.tol, max_iter=c.fit.max_iter,
