@@ -35,6 +35,7 @@ __all__ = [
     "RewardConfig",
     "LinearRewardConfig", "NeuralRewardConfig", "FitConfig", "ExpertConfig", "MetricsConfig", "LoggingConfig",
     "ENVS", "TEACHERS", "REWARDS", "SCHEDULES", "FEEDBACKS", "CURRICULUM_VARIANTS", "CURRICULUM_AGGREGATES",
+    "CURRICULUM_EXPERTS",
     "EXPERTS", "OPTIMIZERS", "FIT_OPTIMIZERS", "INIT_METHODS",
     "DTYPES", "TEACHER_PRESETS", "ScotConfig", "load_config", "load_scot_config", "validate", "register_env",
     "group_defaults", "build_section", "load_group", "check_device",
@@ -44,11 +45,13 @@ SCHEDULES = ("constant", "inv_sqrt", "inv_t")
 FEEDBACKS = ("omniscient", "rollouts")
 CURRICULUM_VARIANTS = ("cur", "learner")
 CURRICULUM_AGGREGATES = ("demo", "start")
+CURRICULUM_EXPERTS = ("target", "optimal")
 EXPERTS = ("soft", "optimal")
 INIT_METHODS = ("newton", "lbfgs", "gradient")
 OPTIMIZERS = ("sgd", "adam")
 FIT_OPTIMIZERS = ("lbfgs", "adam", "sgd")
 LEARNER_HORIZONS = ("auto", "finite", "infinite")
+SCOT_LEARNERS = ("mce_irl", "birl")
 
 
 # ------------------------------------------------------------------------------------- schemas
@@ -289,12 +292,16 @@ class CurriculumConfig(TeacherConfig):
 
     name: str = opt("curriculum", string, "the curriculum teacher (reads only pi_t)")
     variant: str = opt("cur", one_of(CURRICULUM_VARIANTS),
-                       "cur: sum log pi^E - log pi_t (the paper's CUR); learner: sum -log pi_t (Cur-L, no expert policy)")
+                       "cur: sum log pi^E - log pi_t (the paper's CUR); learner: sum -log pi_t (Cur-L, no expert policy; "
+                       "aggregate=start sums it over the start's rollouts, as the authors)")
     aggregate: str = opt("start", one_of(CURRICULUM_AGGREGATES),
                          "start: the start state whose rollouts' ratios sum highest, taught by the expert's exact "
                          "mu^{pi^E, s} (the authors' car-world code); demo: the best rollout itself (an argmax over "
                          "samples picks the rarest ones: docs/teachers.md)")
     demos_per_start: int = opt(5, integer(1), "M expert rollouts per start state (per run): the pool")
+    expert: str = opt("target", one_of(CURRICULUM_EXPERTS),
+                      "the pi^E of the ratio: target (the experiment's expert) | optimal (the hard-optimal policy of "
+                      "the true reward, for any reward model: the authors')")
 
 
 @dataclass
@@ -337,6 +344,14 @@ class ScotConfig:
     learner_lr: float = opt(0.5, number(0, lo_open=True, what="a positive finite step size"),
                             "step size of the learner's projected gradient ascent")
     learner_iters: int = opt(1000, integer(1), "its steps")
+    learner: str = opt("mce_irl", one_of(SCOT_LEARNERS),
+                       "mce_irl: batch MCE-IRL (feature matching, for trajectories that run to their end) | birl: "
+                       "Bayesian IRL of the sets' (s, a) pairs (any length; the paper's evaluation)")
+    alpha: float = opt(100.0, number(0, lo_open=True, what="a positive finite rationality"),
+                       "learner=birl: the Boltzmann rationality (the paper's 100)")
+    birl_q: str = opt("hard", one_of(("hard", "soft")), "learner=birl: the Q of the likelihood (hard: the paper's)")
+    worlds: int = opt(1, integer(1), "run on this many worlds, env.seed, env.seed + 1, ... (env=random_grid), "
+                      "and report each and their mean")
     dtype: str = opt("float64", one_of(DTYPES), "float64 | float32")
     device: str = opt("cpu", string, "cpu | cuda[:N]")
     threads: int = opt(1, integer(1, what="torch intra-op threads"), "torch intra-op threads")
@@ -348,10 +363,20 @@ def load_scot_config(cfg: Any) -> ScotConfig:
     if isinstance(cfg, ScotConfig):
         return cfg
     raw = mapping_of(cfg)
-    env = load_group("env", raw.pop("env", None), "car", {})
+    implied: dict = {}
+    env = load_group("env", raw.pop("env", None), "car", implied)
+    # A world's option may set keys of train.py's config (IMPLIED: Hydra composes them in as a `_global_`
+    # option); SCOT has none of them. Left as implied they are dropped; set to anything else, refused below.
+    own = {f.name for f in fields(ScotConfig)}
+    for over in implied.values():
+        for k, v in over.items():
+            if k not in own and raw.get(k) == v:
+                raw.pop(k)
     top = build_section(ScotConfig, raw, "")
     top.env = env
     env.check()
+    if top.worlds > 1 and not hasattr(env, "seed"):
+        fail("worlds", top.worlds, f"1 with env={env.name} (more worlds are drawn by env.seed, which it has not)")
     check_device(top.device)
     return top
 
