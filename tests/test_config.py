@@ -46,7 +46,7 @@ def test_no_group_yaml_restates_a_default():
     # Group options live in the ConfigStore only; conf/ holds the defaults list and the presets
     # (and the __init__.py that makes it the package torch_aitl.conf).
     assert sorted(p.name for p in (ROOT / "conf").iterdir() if p.name != "__pycache__") == [
-        "__init__.py", "config.yaml", "experiment", "fit.yaml"]
+        "__init__.py", "config.yaml", "experiment", "fit.yaml", "scot.yaml"]
     assert set(REWARDS) == {"linear", "mlp", "custom"}
 
 

@@ -19,8 +19,8 @@ from .gridworld import Gridworld, make_gridworld
 from .tabular import TabularWorld
 from .variants import Interaction, NonlinearCarWorld, make_nonlinear_car_world
 
-# Registered with torch_aitl.config: env=npz, gym (tabular_config), seals, objectworld, binaryworld.
-from . import benchmark_config, seals_config, tabular_config  # noqa: E402,F401,I001
+# Registered with torch_aitl.config: env=npz, gym (tabular_config), seals, objectworld, binaryworld, random_grid.
+from . import benchmark_config, random_grid, seals_config, tabular_config  # noqa: E402,F401,I001
 
 __all__ = [
     "ACTIONS", "CELL_TYPES", "DEFAULT_LANES", "FEATURE_NAMES", "TABLE1_WEIGHTS",
