@@ -39,7 +39,11 @@ def environments(quick: bool):
 
     ids = SEALS_IDS[:2] if quick else SEALS_IDS
     for env_id in ids:
-        yield env_id, gym.make(env_id).unwrapped
+        made = gym.make(env_id)
+        env = made.unwrapped
+        if getattr(env, "horizon", None) is None:  # its episodes end by the time limit: that is its horizon
+            env.horizon = made.spec.max_episode_steps
+        yield env_id, env
     # imitation's test_mce_irl random MDPs: random transitions with branch factors, random observations
     for seed, (S, A, b, H) in enumerate([(5, 3, 2, 10), (12, 4, 3, 20)][:1 if quick else 2]):
         yield f"RandomTransition(S={S}, A={A}, branch={b}, H={H}, seed={seed})", RandomTransitionEnv(
