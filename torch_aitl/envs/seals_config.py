@@ -16,7 +16,7 @@ import numpy as np
 
 from ..checks import ConfigError, fail, integer, number, opt, optional
 from ..config import IMPLIED, EnvConfig, register_env
-from .tabular_config import TABULAR_IMPLIED, _check_tasks, _max_norm, _path, _tasks, required
+from .tabular_config import TABULAR_IMPLIED, _check_tasks, _max_norm, _path, _tasks, features_file, required
 
 __all__ = ["SealsEnvConfig"]
 
@@ -61,18 +61,7 @@ class SealsEnvConfig(EnvConfig):
         return env
 
     def _features(self) -> np.ndarray | None:
-        if self.features is None:
-            return None
-        cached = self.__dict__.get("_phi")
-        if cached is None:
-            try:
-                cached = np.load(self.features, allow_pickle=False)
-            except (OSError, ValueError) as err:
-                fail("env.features", self.features, f"a readable .npy of shape (S, d) ({type(err).__name__}: {err})")
-            if not isinstance(cached, np.ndarray) or cached.ndim != 2 or not np.issubdtype(cached.dtype, np.number):
-                fail("env.features", self.features, "a numeric .npy array of shape (S, d)")
-            self.__dict__["_phi"] = cached
-        return cached
+        return features_file(self)
 
     def _phi(self) -> np.ndarray:
         phi = self._features()

@@ -92,6 +92,22 @@ def _horizon(key, v):
     return integer(1, MAX_HORIZON, "steps per sampled demonstration")(key, v)
 
 
+def features_file(cfg: EnvConfig) -> np.ndarray | None:
+    """The ``(S, d)`` array of ``cfg.features`` (an ``.npy`` path, or ``None``), read once and checked."""
+    if cfg.features is None:
+        return None
+    cached = cfg.__dict__.get("_phi")
+    if cached is None:
+        try:
+            cached = np.load(cfg.features, allow_pickle=False)
+        except (OSError, ValueError) as err:
+            fail("env.features", cfg.features, f"a readable .npy of shape (S, d) ({type(err).__name__}: {err})")
+        if not isinstance(cached, np.ndarray) or cached.ndim != 2 or not np.issubdtype(cached.dtype, np.number):
+            fail("env.features", cfg.features, "a numeric .npy array of shape (S, d)")
+        cfg.__dict__["_phi"] = cached
+    return cached
+
+
 def _max_norm(phi: np.ndarray) -> float:
     return float(np.linalg.norm(phi.astype(np.float64), axis=-1).max()) if phi.size else 0.0
 
@@ -262,18 +278,7 @@ class GymEnvConfig(EnvConfig):
         return env
 
     def _features(self) -> np.ndarray | None:
-        if self.features is None:
-            return None
-        cached = self.__dict__.get("_phi")
-        if cached is None:
-            try:
-                cached = np.load(self.features, allow_pickle=False)
-            except (OSError, ValueError) as err:
-                fail("env.features", self.features, f"a readable .npy of shape (S, d) ({type(err).__name__}: {err})")
-            if not isinstance(cached, np.ndarray) or cached.ndim != 2 or not np.issubdtype(cached.dtype, np.number):
-                fail("env.features", self.features, "a numeric .npy array of shape (S, d)")
-            self.__dict__["_phi"] = cached
-        return cached
+        return features_file(self)
 
     def _num_states(self) -> int:
         return len(self._env().unwrapped.P)
