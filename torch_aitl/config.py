@@ -41,7 +41,7 @@ __all__ = [
     "group_defaults", "build_section", "load_group", "check_device",
 ]
 
-SCHEDULES = ("constant", "inv_sqrt", "inv_t")
+SCHEDULES = ("constant", "inv_sqrt", "inv_t", "warmup")
 FEEDBACKS = ("omniscient", "rollouts")
 CURRICULUM_VARIANTS = ("cur", "learner")
 CURRICULUM_AGGREGATES = ("demo", "start")
@@ -229,7 +229,11 @@ class LearnerConfig:
     name: str = opt("mce_irl", one_of(("mce_irl",)), "the sequential MCE-IRL learner")
     eta: float = opt(0.5, number(0, lo_open=True, what="a positive finite learning rate"),
                      "learning rate, or the schedule's scale")
-    schedule: str = opt("constant", one_of(SCHEDULES), "constant | inv_sqrt (eta / sqrt(t)) | inv_t (eta / t)")
+    schedule: str = opt("constant", one_of(SCHEDULES), "constant | inv_sqrt (eta / sqrt(t)) | inv_t (eta / t) | "
+                        "warmup (warmup_eta / sqrt(t) for t <= warmup_steps, then eta)")
+    warmup_steps: int = opt(0, integer(0), "schedule=warmup: the steps of warmup_eta / sqrt(t)")
+    warmup_eta: float = opt(0.5, number(0, lo_open=True, what="a positive finite learning rate"),
+                            "schedule=warmup: the warm-up's scale")
     radius: float = opt(31.6227766, number(0, lo_open=True, what="a positive finite radius r of Omega"),
                         "r, Omega = {||lambda||_2 <= r}; about 10 sqrt(d) for the car world's d = 10")
     horizon: str = opt("auto", one_of(LEARNER_HORIZONS),
@@ -505,19 +509,31 @@ ENVS: dict[str, type[EnvConfig]] = {"car": CarEnvConfig, "car_nonlinear": Nonlin
 #: place where a teacher (its classes and this schema) is added.
 TEACHERS: dict[str, type[TeacherConfig]] = {}
 REWARDS: dict[str, type[RewardConfig]] = {"linear": LinearRewardConfig, "mlp": NeuralRewardConfig,
-                                          "custom": NeuralRewardConfig}
+                                          "custom": NeuralRewardConfig, "quadratic": NeuralRewardConfig}
 LEARNERS: dict[str, type[LearnerConfig]] = {"mce_irl": LearnerConfig}
 GROUPS = {"env": ENVS, "learner": LEARNERS, "teacher": TEACHERS, "reward": REWARDS}
 # What selecting a group option sets elsewhere (Hydra: a `_global_` option; dicts: load_config).
 IMPLIED: dict[tuple[str, str], dict] = {("teacher", "agnostic"): {"learner": {"schedule": "inv_sqrt"}}}
 # Options whose defaults differ from their schema's (same schema, another default).
-OPTION_DEFAULTS: dict[tuple[str, str], dict] = {("reward", "custom"): {"name": "custom", "model": {"_target_": "???"}}}
+OPTION_DEFAULTS: dict[tuple[str, str], dict] = {
+    ("reward", "custom"): {"name": "custom", "model": {"_target_": "???"}},
+    # The curriculum paper's learner a . phi + (b . phi)^2 from a = b = 1 (torch_aitl.rewards.QuadraticReward).
+    ("reward", "quadratic"): {"name": "quadratic", "model": {"_target_": "torch_aitl.rewards.QuadraticReward",
+                                                             "init": 1.0}},
+}
 
 
 # Teacher presets: a `teacher=<preset>` option that is a schema with other values (its `name` stays the
 # schema's, so loading is unchanged); the comparison sweep (conf/experiment/teachers.yaml) needs one
 # option per teacher it compares.
-TEACHER_PRESETS: dict[str, tuple[str, dict]] = {"assistive_rollouts": ("assistive", {"feedback": "rollouts"})}
+TEACHER_PRESETS: dict[str, tuple[str, dict]] = {"assistive_rollouts": ("assistive", {"feedback": "rollouts"}),
+                                                 # the curriculum paper's teachers (conf/experiment/curriculum_paper.yaml):
+                                                 # 10 rollouts per start, its hard-optimal expert in the ratio
+                                                 "curriculum_paper": ("curriculum", {"demos_per_start": 10,
+                                                                                     "expert": "optimal"}),
+                                                 "curriculum_learner_paper": ("curriculum", {
+                                                     "variant": "learner", "demos_per_start": 10, "expert": "optimal"}),
+                                                 "assistive_paper": ("assistive", {"demos_per_start": 10})}
 
 
 def register_env(schema: type[EnvConfig]) -> None:
@@ -647,6 +663,9 @@ def _check(c: Config) -> None:
         if getattr(c.teacher, "feedback", "omniscient") != "omniscient":
             fail("teacher.feedback", c.teacher.feedback, f"'omniscient' with reward={c.reward.name} (the teacher's "
                   "estimate of the learner from rollouts is linear MCE-IRL)")
+    if c.learner.schedule == "warmup" and getattr(c.teacher, "feedback", "omniscient") != "omniscient":
+        fail("learner.schedule", "warmup", "constant, inv_sqrt or inv_t with teacher.feedback=rollouts (its estimate "
+             "of eta fits one scale of the schedule's shape; warmup has two)")
     _check_scales(c)
 
 

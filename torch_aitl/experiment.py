@@ -321,6 +321,7 @@ def _neural_parts(c: Config, world: World, starts: Tensor, streams: RunStreams, 
     same = bool((theta1 == theta1[:1]).all())
     target = make_neural_target(mdp, fn, expert, true_reward, theta1[0] if same else fn.theta0, **fit)
     learner = NeuralMCEIRL(mdp, fn, theta1, eta=r.eta, schedule=c.learner.schedule, optimizer=r.optimizer,
+                           warmup_steps=c.learner.warmup_steps, warmup_eta=c.learner.warmup_eta,
                            radius=math.inf if r.radius is None else r.radius, eval_reward=true_reward)
     return target, learner
 
@@ -396,7 +397,8 @@ def build_experiment(cfg: Any, run_ids: list[int] | None = None, *, shared: dict
         # Sampled pre-training draws from the runs' streams: never shared, so the streams stay in step.
         lam1 = (first_params() if init.demos_per_task > 0 else
                 _memo(shared, target_key + ("init", tuple(c.init_tasks), repr(init), R), first_params).clone())
-        kw = dict(eta=c.learner.eta, schedule=c.learner.schedule, radius=c.learner.radius, eval_reward=target.true_reward)
+        kw = dict(eta=c.learner.eta, schedule=c.learner.schedule, radius=c.learner.radius, eval_reward=target.true_reward,
+                  warmup_steps=c.learner.warmup_steps, warmup_eta=c.learner.warmup_eta)
         learner = (SequentialMCEIRL(mdp, lam1, **kw) if H is None else FiniteHorizonMCEIRL(mdp, lam1, horizon=H, **kw))
     ctx = TeachingContext(mdp, target, torch.nonzero(mdp.initial > 0).squeeze(-1), world.horizon, c.steps, streams,
                           occupancy=demo_occupancies if learner.needs_occupancy else None)

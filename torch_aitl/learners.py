@@ -78,14 +78,17 @@ def project_ball(lam: Tensor, radius: float) -> Tensor:
     return lam * torch.clamp(radius / norm.clamp_min(1e-300), max=1.0)
 
 
-def learning_rate(schedule: str, eta: float, t: int) -> float:
-    """``eta_t`` at step ``t >= 1``: ``constant`` ``eta``, ``inv_sqrt`` ``eta / sqrt(t)``, ``inv_t`` ``eta / t``."""
+def learning_rate(schedule: str, eta: float, t: int, *, warmup_steps: int = 0, warmup_eta: float = 0.5) -> float:
+    """``eta_t`` at step ``t >= 1``: ``constant`` ``eta``, ``inv_sqrt`` ``eta / sqrt(t)``, ``inv_t`` ``eta / t``,
+    ``warmup`` ``warmup_eta / sqrt(t)`` for ``t <= warmup_steps``, then the constant ``eta``."""
     if schedule == "constant":
         return eta
     if schedule == "inv_sqrt":
         return eta / math.sqrt(t)
     if schedule == "inv_t":
         return eta / t
+    if schedule == "warmup":
+        return warmup_eta / math.sqrt(t) if t <= warmup_steps else eta
     raise ValueError(f"learner.schedule: unknown {schedule!r}; expected one of {SCHEDULES}")
 
 
@@ -344,9 +347,15 @@ class Learner(ABC):
     horizon: int | None = None
 
     def __init__(self, mdp: TabularMDP, *, eta: float, schedule: str, radius: float, eval_reward: Tensor | None,
-                 eta_key: str, solver: str = "auto", reuse: bool | str = True) -> None:
+                 eta_key: str, solver: str = "auto", reuse: bool | str = True, warmup_steps: int = 0,
+                 warmup_eta: float = 0.5) -> None:
         check_rate(eta, schedule, key=eta_key)
+        if schedule == "warmup":
+            check_rate(warmup_eta, "constant", key="learner.warmup_eta")
+            if not (isinstance(warmup_steps, int) and warmup_steps >= 0):
+                raise ValueError(f"learner.warmup_steps: expected an integer >= 0, got {warmup_steps!r}")
         self.mdp, self.eta, self.schedule, self.radius = mdp, float(eta), schedule, float(radius)
+        self.warmup_steps, self.warmup_eta = int(warmup_steps), float(warmup_eta)
         self.eval_reward = eval_reward
         self.t = 1
         choose_method(mdp, solver)  # validates the name
@@ -388,7 +397,7 @@ class Learner(ABC):
         ...
 
     def eta_t(self) -> float:
-        return learning_rate(self.schedule, self.eta, self.t)
+        return learning_rate(self.schedule, self.eta, self.t, warmup_steps=self.warmup_steps, warmup_eta=self.warmup_eta)
 
     def step(self, starts: Tensor, mu_xi: Tensor | None = None, *, rho_xi: Tensor | None = None) -> None:
         """One update of every run. Args: ``starts (R,)`` state indices, ``mu_xi (R, d)`` the
@@ -460,6 +469,8 @@ class SequentialMCEIRL(Learner):
         mdp: the MDP.
         lam1: ``(R, d)`` initial parameters ``lambda_1``.
         eta: learning rate (or the schedule's scale); schedule: one of :data:`SCHEDULES`.
+        warmup_steps, warmup_eta: ``schedule="warmup"``: ``warmup_eta / sqrt(t)`` for ``t <= warmup_steps``,
+            then the constant ``eta``.
         radius: Omega's radius ``r``.
         eval_reward: ``(S,)`` or ``(S, A)``, optional: the reward under which to report the policy's value.
         solver, reuse: how the policy statistics are solved (:class:`Learner`).
@@ -467,9 +478,9 @@ class SequentialMCEIRL(Learner):
 
     def __init__(self, mdp: TabularMDP, lam1: Tensor, *, eta: float, schedule: str = "constant",
                  radius: float = float("inf"), eval_reward: Tensor | None = None, solver: str = "auto",
-                 reuse: bool | str = True) -> None:
+                 reuse: bool | str = True, warmup_steps: int = 0, warmup_eta: float = 0.5) -> None:
         super().__init__(mdp, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward, eta_key="learner.eta",
-                         solver=solver, reuse=reuse)
+                         solver=solver, reuse=reuse, warmup_steps=warmup_steps, warmup_eta=warmup_eta)
         self.lam = project_ball(lam1.to(mdp.dtype), self.radius)
         self.lam_sum = torch.zeros_like(self.lam)
         self.refresh()
@@ -544,11 +555,13 @@ class FiniteHorizonMCEIRL(SequentialMCEIRL):
     """
 
     def __init__(self, mdp: TabularMDP, lam1: Tensor, *, horizon: int, eta: float, schedule: str = "constant",
-                 radius: float = float("inf"), eval_reward: Tensor | None = None) -> None:
+                 radius: float = float("inf"), eval_reward: Tensor | None = None, warmup_steps: int = 0,
+                 warmup_eta: float = 0.5) -> None:
         if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon: expected a positive number of steps, got {horizon!r}")
         self.horizon = int(horizon)
-        super().__init__(mdp, lam1, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward)
+        super().__init__(mdp, lam1, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward,
+                         warmup_steps=warmup_steps, warmup_eta=warmup_eta)
 
     def refresh(self, init: Tensor | None = None) -> None:
         self.set_stats(finite_horizon_stats(self.mdp, self.reward(), self.eval_reward, horizon=self.horizon))
@@ -601,9 +614,9 @@ class NeuralMCEIRL(Learner):
     def __init__(self, mdp: TabularMDP, reward_fn, theta1: Tensor, *, eta: float, schedule: str = "constant",
                  optimizer: str = "sgd", betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
                  radius: float = float("inf"), eval_reward: Tensor | None = None, solver: str = "auto",
-                 reuse: bool | str = True) -> None:
+                 reuse: bool | str = True, warmup_steps: int = 0, warmup_eta: float = 0.5) -> None:
         super().__init__(mdp, eta=eta, schedule=schedule, radius=radius, eval_reward=eval_reward, eta_key="reward.eta",
-                         solver=solver, reuse=reuse)
+                         solver=solver, reuse=reuse, warmup_steps=warmup_steps, warmup_eta=warmup_eta)
         if optimizer not in OPTIMIZERS:
             raise ValueError(f"reward.optimizer: unknown {optimizer!r}; expected one of {OPTIMIZERS}")
         if theta1.dim() != 2 or theta1.shape[1] != reward_fn.num_params:

@@ -2,6 +2,7 @@
 
 * :class:`LinearReward`: the paper's ``R(s) = <lambda, phi(s)>``.
 * :class:`MLPReward`: a multilayer perceptron on the features (configurable widths, activation).
+* :class:`QuadraticReward`: ``R(s) = <a, phi(s)> + <b, phi(s)>^2``, the curriculum paper's learner.
 * Any other module with the same call signature ``module(features (S, d)) -> (S,)`` works: name
   it in the config with ``_target_`` (see :func:`make_reward_model`).
 
@@ -21,6 +22,7 @@ Here ``J = dR_theta / dtheta`` is the ``(S, P)`` Jacobian of the rewards of all 
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Mapping, Sequence
 
 import torch
@@ -29,7 +31,7 @@ from torch.func import functional_call, jacrev, jvp, vjp, vmap
 
 from .mdp import TabularMDP, Tensor
 
-__all__ = ["ACTIVATIONS", "LinearReward", "MLPReward", "ConvReward", "FunctionalReward", "make_reward_model"]
+__all__ = ["ACTIVATIONS", "LinearReward", "MLPReward", "QuadraticReward", "ConvReward", "FunctionalReward", "make_reward_model"]
 
 ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
     "tanh": nn.Tanh,
@@ -97,6 +99,34 @@ class MLPReward(nn.Module):
     def forward(self, features: Tensor) -> Tensor:
         """``features (..., S, d)`` -> ``(..., S)``."""
         return self.net(features).squeeze(-1)
+
+
+class QuadraticReward(nn.Module):
+    """``R(s) = <a, phi(s)> + <b, phi(s)>^2``: the reward learner of the curriculum paper's car-driving
+    experiment (Yengera et al., NeurIPS 2021), ``2 d`` parameters.
+
+    The squared term can represent one product of features (e.g. the carpool term ``HOV x car1``
+    of ``env=car_nonlinear``) that a linear reward cannot. At ``b = 0`` the gradient in ``b``
+    (``2 <b, phi> phi``) vanishes, so ``b`` would never move: the parameters start at ``init``
+    (the authors' ``w = 1``).
+
+    Args:
+        num_features: ``d``.
+        init: the initial value of every entry of ``a`` and ``b``.
+    """
+
+    def __init__(self, num_features: int, init: float = 1.0) -> None:
+        super().__init__()
+        if num_features < 1:
+            raise ValueError(f"num_features: expected >= 1, got {num_features}")
+        if not (isinstance(init, (int, float)) and math.isfinite(init)):
+            raise ValueError(f"reward.model.init: expected a finite number, got {init!r}")
+        self.linear = nn.Parameter(torch.full((num_features,), float(init)))
+        self.quadratic = nn.Parameter(torch.full((num_features,), float(init)))
+
+    def forward(self, features: Tensor) -> Tensor:
+        """``features (..., S, d)`` -> ``(..., S)``."""
+        return features @ self.linear + (features @ self.quadratic) ** 2
 
 
 def make_reward_model(spec: Any, num_features: int, *, seed: int = 0, dtype: torch.dtype = torch.float64,

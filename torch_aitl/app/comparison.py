@@ -28,7 +28,7 @@ from .records import read_metrics
 from .report import check_sweep_dir, demonstrations_needed, job_status
 
 __all__ = ["FRACTIONS", "collect_jobs", "label", "comparison_table", "comparison_report",
-           "TeachersReport"]
+           "TeachersReport", "PAPER_NAMES", "curriculum_paper_report", "CurriculumPaperReport"]
 
 FRACTIONS = (0.5, 0.25, 0.1)
 CURVES = (("lambda_dist", "||lambda_t - lambda*||"), ("value_gap", "value gap V*(P0) - V^pi_t(P0)"))
@@ -186,6 +186,93 @@ class TeachersReport(Callback):
         sweep_dir = str(config.hydra.sweep.dir)
         report = comparison_report(sweep_dir, scot=self.scot)
         print(f"teachers report: {os.path.join(sweep_dir, 'teachers')} ({len(report['teachers'])} teachers)")
+
+
+# The curriculum paper's names of the teachers, and its authors' value gaps at t = 200 (docs/teachers.md):
+# layout 0, and the mean over their 4 layouts.
+PAPER_NAMES = {"curriculum (CUR)": "Cur", "agnostic": "Agn", "assistive": "Omn", "curriculum (Cur-L)": "Cur-L"}
+PAPER_GAPS = {"Cur": (0.59, 0.64), "Agn": (0.90, 0.98), "Omn": (2.49, 2.51), "Cur-L": (3.49, 3.12)}
+
+
+def _mean_se(x: np.ndarray) -> tuple[float, float]:
+    return float(np.mean(x)), float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
+def curriculum_paper_report(sweep_dir: str) -> dict[str, Any]:
+    """Write ``table.md``, ``curriculum_paper.png`` and ``report.json`` into ``<sweep_dir>/curriculum_paper``.
+
+    The sweep of ``experiment=curriculum_paper``: one job per teacher and layout
+    (``env.layout_seed``). The table has the value gap at the last step per teacher and layout
+    (mean +- standard error over runs), over the layouts (the mean of the layouts' means +- their
+    standard error), and the authors' figures; the figure the value gap against ``t`` (mean over
+    runs and layouts).
+    """
+    jobs = collect_jobs(sweep_dir)
+    out = Path(sweep_dir) / "curriculum_paper"
+    out.mkdir(parents=True, exist_ok=True)
+    curves: dict[str, dict[int, np.ndarray]] = {}
+    for job in jobs:
+        name = PAPER_NAMES.get(job["label"], job["label"])
+        layout = int(job["config"]["env"].get("layout_seed", 0))
+        if layout in curves.setdefault(name, {}):
+            raise ValueError(f"comparison: two jobs of {name} on layout {layout} in {sweep_dir}; expected one")
+        curves[name][layout] = job["table"]["value_gap"]  # (T + 1, R)
+    layouts = sorted({k for c in curves.values() for k in c})
+    steps = {c.shape[0] - 1 for by in curves.values() for c in by.values()}
+    runs = {c.shape[1] for by in curves.values() for c in by.values()}
+    T = max(steps)
+    head = ("| teacher | " + " | ".join(f"layout {k}" for k in layouts) + f" | over {len(layouts)} layouts | "
+            "authors, layout 0 | authors, 4 layouts |")
+    lines = [head, "|---|" + "---|" * (len(layouts) + 3)]
+    report: dict[str, Any] = {"sweep_dir": str(sweep_dir), "steps": sorted(steps), "runs": sorted(runs),
+                              "layouts": layouts, "teachers": {}}
+    for name, by in curves.items():
+        cells, means = [], []
+        for k in layouts:
+            if k not in by:
+                cells.append("-")
+                continue
+            m, se = _mean_se(by[k][-1])
+            means.append(m)
+            cells.append(f"{m:.3g} +- {se:.2g}")
+        m, se = _mean_se(np.array(means))
+        paper = PAPER_GAPS.get(name, (None, None))
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {m:.3g} +- {se:.2g} | "
+                     + " | ".join("-" if p is None else f"{p:.2f}" for p in paper) + " |")
+        report["teachers"][name] = {"label": name, "final_by_layout": dict(zip(layouts, means)), "final_mean": m,
+                                    "final_se": se, "authors": paper}
+    text = ["# The curriculum paper's car-driving experiment", "",
+            f"Sweep: `{sweep_dir}`. Value gap `V*(P0) - V^pi_t(P0)` at t = {T}, mean +- standard error over "
+            f"{'/'.join(map(str, sorted(runs)))} runs per layout; over the layouts: the mean of the layouts' means "
+            "+- their standard error.", "", *lines, ""]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, by in curves.items():
+        mean = np.mean([np.nanmean(c, axis=1) for c in by.values()], axis=0)
+        ax.plot(np.arange(len(mean)), mean, label=name)
+    ax.set_xlabel("demonstrations t")
+    ax.set_title(f"value gap V*(P0) - V^pi_t(P0), mean over runs and {len(layouts)} layouts")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "curriculum_paper.png", dpi=110)
+    plt.close(fig)
+    (out / "table.md").write_text("\n".join(text))
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+class CurriculumPaperReport(Callback):
+    """Hydra callback: after ``-m experiment=curriculum_paper``, write its table and figure into
+    ``<sweep dir>/curriculum_paper``."""
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        sweep_dir = str(config.hydra.sweep.dir)
+        curriculum_paper_report(sweep_dir)
+        print(f"curriculum paper report: {os.path.join(sweep_dir, 'curriculum_paper', 'table.md')}")
 
 
 def main(argv: list[str] | None = None) -> int:
