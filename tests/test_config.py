@@ -47,7 +47,7 @@ def test_no_group_yaml_restates_a_default():
     # (and the __init__.py that makes it the package torch_aitl.conf).
     assert sorted(p.name for p in (ROOT / "conf").iterdir() if p.name != "__pycache__") == [
         "__init__.py", "config.yaml", "experiment", "fit.yaml", "scot.yaml"]
-    assert set(REWARDS) == {"linear", "mlp", "custom"}
+    assert set(REWARDS) == {"linear", "mlp", "custom", "quadratic"}
 
 
 BAD = [
