@@ -20,7 +20,7 @@ import pytest
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = ("aitl-train", "aitl-fit", "aitl-scot", "aitl-report")
+SCRIPTS = ("aitl-train", "aitl-fit", "aitl-scot", "aitl-demos", "aitl-report")
 
 
 @pytest.fixture(scope="module")
