@@ -82,7 +82,7 @@ def test_a_bad_value_exits_2_with_one_line_before_any_computation(tmp_path):
     res = subprocess.run([sys.executable, str(ROOT / "train.py"), f"hydra.run.dir={tmp_path}", "learner.eta=inf"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert res.returncode == 2
-    assert res.stderr.strip() == "error: learner.eta=inf is invalid; expected a positive finite learning rate"
+    assert res.stderr.strip() == "error: learner.eta=inf is invalid; expected a positive finite learning rate, or auto"
     assert not (tmp_path / "metrics.csv").exists()
 
 

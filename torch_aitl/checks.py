@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import field
 from typing import Any, Callable
 
-__all__ = ["ConfigError", "fail", "integer", "number", "boolean", "one_of", "optional", "anything", "string",
+__all__ = ["ConfigError", "fail", "integer", "number", "boolean", "one_of", "optional", "auto_or", "anything", "string",
            "integer_list", "number_list", "task_map", "opt", "mapping_of"]
 
 
@@ -67,6 +67,11 @@ def one_of(options) -> Callable[[str, Any], Any]:
 
 def optional(inner: Callable[[str, Any], Any]) -> Callable[[str, Any], Any]:
     return lambda key, v: None if v is None else inner(key, v)
+
+
+def auto_or(inner: Callable[[str, Any], Any]) -> Callable[[str, Any], Any]:
+    """``"auto"`` (a default resolved once the world is built) or what ``inner`` accepts."""
+    return lambda key, v: "auto" if v == "auto" else inner(key, v)
 
 
 def anything(key, v):

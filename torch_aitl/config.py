@@ -24,7 +24,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any, Mapping
 
 from .checks import (
-    ConfigError, anything, boolean, fail, integer, integer_list, mapping_of, number, number_list, one_of, opt, optional,
+    ConfigError, anything, auto_or, boolean, fail, integer, integer_list, mapping_of, number, number_list, one_of, opt, optional,
     plain, string, task_map,
 )
 from .mdp import DTYPES
@@ -227,8 +227,11 @@ class LearnerConfig:
     """Sequential MCE-IRL (Algorithm 2): ``lambda <- Proj_Omega[lambda - eta_t (mu^{pi_t, s} - mu^xi)]``."""
 
     name: str = opt("mce_irl", one_of(("mce_irl",)), "the sequential MCE-IRL learner")
-    eta: float = opt(0.5, number(0, lo_open=True, what="a positive finite learning rate"),
-                     "learning rate, or the schedule's scale")
+    eta: float | str = opt("auto", auto_or(number(0, lo_open=True, what="a positive finite learning rate, or auto")),
+                           "learning rate, or the schedule's scale; auto (the default): scaled to the MDP, "
+                           "0.5 (B_car / B)^2 to two figures, B = max_s max_pi E[sum_t gamma^t ||phi(s_t)||] the bound on "
+                           "||mu^{pi, s}|| (<= max||phi|| / (1 - gamma)): the paper's 0.5 on its car world, 0.014 on "
+                           "FrozenLake-v1 (torch_aitl.step_size; the value used is in summary.json's learner.eta)")
     schedule: str = opt("constant", one_of(SCHEDULES), "constant | inv_sqrt (eta / sqrt(t)) | inv_t (eta / t)")
     radius: float = opt(31.6227766, number(0, lo_open=True, what="a positive finite radius r of Omega"),
                         "r, Omega = {||lambda||_2 <= r}; about 10 sqrt(d) for the car world's d = 10")
@@ -277,9 +280,9 @@ class AssistiveConfig(TeacherConfig):
     init_iters: int = opt(200, integer(0), "feedback=rollouts: MCE-IRL steps of the first estimate (from 0)")
     fit_lr: float = opt(0.5, number(0, lo_open=True, what="a positive finite step size"),
                         "feedback=rollouts: step size of the estimate's projected gradient ascent")
-    eta0: float = opt(LearnerConfig.eta, number(0, lo_open=True, what="a positive finite learning rate"),
-                      "feedback=rollouts: the estimate of eta before any step was seen (the learner's default "
-                      "eta: the teacher knows the family, not this learner); eta_hat stays in [eta0 / 100, 100 eta0]")
+    eta0: float = opt(0.5, number(0, lo_open=True, what="a positive finite learning rate"),
+                      "feedback=rollouts: the estimate of eta before any step was seen (the paper's car-world eta: "
+                      "the teacher knows the family, not this learner); eta_hat stays in [eta0 / 100, 100 eta0]")
 
     def check(self) -> None:
         if self.demos_per_start == 0 and not self.include_expected:
@@ -681,7 +684,7 @@ def _check_scales(c: Config) -> None:
     if phi is not None:
         eta = c.reward.eta if c.reward.neural else c.learner.eta
         g = 2 * phi * horizon
-        if not eta * g < math.sqrt(big / 10):
+        if eta != "auto" and not eta * g < math.sqrt(big / 10):  # auto: (eta * B)^2 stays near 0.5 B_car^2
             key = "reward.eta" if c.reward.neural else "learner.eta"
             fail(key, eta, f"a learning rate with (eta * 2 max||phi|| / (1 - gamma))^2 finite in {c.dtype} "
                   f"(eta < {math.sqrt(big / 10) / g:.3g})")

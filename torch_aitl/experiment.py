@@ -27,6 +27,7 @@ from .learners import (
     refresh_together,
 )
 from .mdp import Tensor
+from .step_size import default_eta
 from .rewards import FunctionalReward, make_reward_model
 from .targets import Target, expert_policy_for, linear_target_from_config, make_neural_target
 from .teachers import RunStreams, Teacher, TeachingContext, make_teacher
@@ -230,6 +231,7 @@ class Experiment:
         extra = self.target.metrics(self.learner.reward())
         return {
             "output": "lambda_avg (Algorithm 3)" if averaged else "pi_{T+1} (Algorithm 4)",
+            "learner_eta": float(self.learner.eta),  # the step size used (learner.eta=auto resolved)
             "output_value_gap_mean": float((tgt.expert_value @ mdp.initial - value).mean()),
             "output_lambda_dist_mean": float((lam - tgt.params_star).norm(dim=-1).mean()),
             "final_lambda_dist_mean": float((self.learner.params - tgt.params_star).norm(dim=-1).mean()),
@@ -325,6 +327,12 @@ def _neural_parts(c: Config, world: World, starts: Tensor, streams: RunStreams, 
     return target, learner
 
 
+def learner_eta(c: Config, mdp, horizon: int | None) -> float:
+    """``learner.eta``, with ``auto`` resolved to :func:`~torch_aitl.step_size.default_eta` of ``mdp``
+    (over ``horizon`` steps for the finite-horizon model)."""
+    return default_eta(mdp, horizon) if c.learner.eta == "auto" else float(c.learner.eta)
+
+
 def model_horizon(c: Config, world: World) -> int | None:
     """The learner's horizon: ``None`` for the infinite-horizon model, else ``H`` (``learner.horizon``:
     ``finite`` is the world's ``horizon``, ``auto`` the world's own ``finite_horizon``, if any).
@@ -396,7 +404,7 @@ def build_experiment(cfg: Any, run_ids: list[int] | None = None, *, shared: dict
         # Sampled pre-training draws from the runs' streams: never shared, so the streams stay in step.
         lam1 = (first_params() if init.demos_per_task > 0 else
                 _memo(shared, target_key + ("init", tuple(c.init_tasks), repr(init), R), first_params).clone())
-        kw = dict(eta=c.learner.eta, schedule=c.learner.schedule, radius=c.learner.radius, eval_reward=target.true_reward)
+        kw = dict(eta=learner_eta(c, mdp, H), schedule=c.learner.schedule, radius=c.learner.radius, eval_reward=target.true_reward)
         learner = (SequentialMCEIRL(mdp, lam1, **kw) if H is None else FiniteHorizonMCEIRL(mdp, lam1, horizon=H, **kw))
     ctx = TeachingContext(mdp, target, torch.nonzero(mdp.initial > 0).squeeze(-1), world.horizon, c.steps, streams,
                           occupancy=demo_occupancies if learner.needs_occupancy else None)
