@@ -235,6 +235,7 @@ class Experiment:
             "output_value_gap_mean": float((tgt.expert_value @ mdp.initial - value).mean()),
             "output_lambda_dist_mean": float((lam - tgt.params_star).norm(dim=-1).mean()),
             "final_lambda_dist_mean": float((self.learner.params - tgt.params_star).norm(dim=-1).mean()),
+            **self.teacher.summary(),
             **({"final_reward_dist_id_mean": float(extra["reward_dist_id"].mean())} if "reward_dist_id" in extra else {}),
         }
 

@@ -28,6 +28,7 @@ choices do not depend on which other runs share its batch.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -236,6 +237,14 @@ class Teacher:
     def load_state_dict(self, state: dict) -> None:
         pass
 
+    def summary(self) -> dict:
+        """What the teacher has to say about the run, for ``summary.json`` (numbers)."""
+        return {}
+
+
+#: Consecutive steps in which no candidate lowers objective (6) before the assistive teacher warns.
+OVERSHOOT_STEPS = 5
+
 
 class AgnosticTeacher(Teacher):
     """Algorithm 3: a random expert demonstration from a random start state ``s ~ P0``."""
@@ -352,6 +361,11 @@ class AssistiveTeacher(Teacher):
                 rho_parts.append(rho_e.expand(R, -1, -1).unsqueeze(2))
         self.mu_pool = torch.cat(parts, dim=2)  # (R, K, M, d)
         self.rho_pool = torch.cat(rho_parts, dim=2) if rho_parts else None  # (R, K, M, S)
+        # Steps whose best candidate still has objective (6) > 0 (the distance grows whatever is
+        # taught: the step size is too large), in all and in a row, per run (R,).
+        self.overshoot_steps = torch.zeros(R, dtype=torch.long)
+        self.overshoot_streak = torch.zeros(R, dtype=torch.long)
+        self.warned = False
 
     @property
     def pool_size(self) -> int:
@@ -380,7 +394,36 @@ class AssistiveTeacher(Teacher):
         rows = torch.arange(self.runs, device=gap.device)
         beta, delta = synthetic_fit(mu_pi[rows, k] - mu_xi, gap, eta)
         rho_xi = None if self.rho_pool is None else self.rho_pool[rows, k, m]
+        self._note_overshoot(obj[rows, best], learner, t)
         return Choice(K[k], mu_xi, {"objective": obj[rows, best], "beta": beta, "delta": delta}, rho_xi=rho_xi)
+
+    def _note_overshoot(self, best: Tensor, learner, t: int) -> None:
+        """Count the runs whose best objective (6) ``best (R,)`` is positive; warn once (a
+        ``RuntimeWarning``, on stderr by default) when one has been for :data:`OVERSHOOT_STEPS` steps in a row."""
+        over = (best > 0).cpu()
+        self.overshoot_steps += over
+        self.overshoot_streak = (self.overshoot_streak + 1) * over
+        if not self.warned and int(self.overshoot_streak.max()) >= OVERSHOOT_STEPS:
+            self.warned = True
+            eta = learner.eta_t()
+            warnings.warn(f"assistive teacher: no candidate lowers objective (6) for {OVERSHOOT_STEPS} steps in a row "
+                          f"(step {t}, {int(over.sum())} of {self.runs} runs): every demonstration moves the learner "
+                          f"away from lambda*, the step size is too large; try learner.eta={eta / 10:.3g} "
+                          f"(now {eta:.3g}) or learner.eta=auto", RuntimeWarning, stacklevel=2)
+
+    def state_dict(self) -> dict:
+        return {"overshoot_steps": self.overshoot_steps.clone(), "overshoot_streak": self.overshoot_streak.clone(),
+                "warned": int(self.warned)}
+
+    def load_state_dict(self, state: dict) -> None:
+        if "overshoot_steps" in state:  # checkpoints from before the count have none
+            self.overshoot_steps = state["overshoot_steps"].clone()
+            self.overshoot_streak = state["overshoot_streak"].clone()
+            self.warned = bool(state["warned"])
+
+    def summary(self) -> dict:
+        """``overshoot_steps_mean``: the steps per run in which no candidate lowered objective (6)."""
+        return {"overshoot_steps_mean": float(self.overshoot_steps.double().mean())}
 
 
 def score_pool_neural(rho_pi: Tensor, rho_pool: Tensor, j_gap: Tensor, gram: Tensor, eta: float
