@@ -363,8 +363,8 @@ class AssistiveTeacher(Teacher):
         self.rho_pool = torch.cat(rho_parts, dim=2) if rho_parts else None  # (R, K, M, S)
         # Steps whose best candidate still has objective (6) > 0 (the distance grows whatever is
         # taught: the step size is too large), in all and in a row, per run (R,).
-        self.overshoot_steps = torch.zeros(R, dtype=torch.long)
-        self.overshoot_streak = torch.zeros(R, dtype=torch.long)
+        self.overshoot_steps = torch.zeros(R, dtype=torch.long, device=ctx.mdp.device)
+        self.overshoot_streak = torch.zeros(R, dtype=torch.long, device=ctx.mdp.device)
         self.warned = False
 
     @property
@@ -400,7 +400,7 @@ class AssistiveTeacher(Teacher):
     def _note_overshoot(self, best: Tensor, learner, t: int) -> None:
         """Count the runs whose best objective (6) ``best (R,)`` is positive; warn once (a
         ``RuntimeWarning``, on stderr by default) when one has been for :data:`OVERSHOOT_STEPS` steps in a row."""
-        over = (best > 0).cpu()
+        over = best > 0
         self.overshoot_steps += over
         self.overshoot_streak = (self.overshoot_streak + 1) * over
         if not self.warned and int(self.overshoot_streak.max()) >= OVERSHOOT_STEPS:
