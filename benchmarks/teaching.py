@@ -52,7 +52,10 @@ def worker(path: str, steps: int, method: str, teacher: str) -> dict:
     from torch_aitl.experiment import build_experiment
 
     torch.set_num_threads(1)
+    # learner.eta=0.5, the step the measurements in docs/performance.md were made with (the default,
+    # auto, scales it to each MDP; the solvers' work per step does not depend on it).
     cfg = {"env": {"name": "npz", "path": path}, "teacher": {"name": teacher}, "steps": steps, "runs": 30,
+           "learner": {"eta": 0.5},
            "logging": {"figures": False, "tensorboard": False, "progress": False}}
     exp = build_experiment(cfg)
     exp.learner.reuse = {"cold": False, "warm": True, "always": "always"}[method]
