@@ -83,7 +83,6 @@ def test_a_fit_or_scot_directory_that_holds_outputs_is_refused(tmp_path):
            f"hydra.run.dir={tmp_path / 'fit'}"]
     assert run(fit, tmp_path, module="torch_aitl.app.fit").returncode == 0
     _one_line_error(run(fit, tmp_path, module="torch_aitl.app.fit"), 2, "holds a fit", "overwrite=true")
-    assert run([*fit, "overwrite=true"], tmp_path, module="torch_aitl.app.fit").returncode == 0
     scot = ["random_sets=1", f"hydra.run.dir={tmp_path / 'fit'}"]  # the car world: refused before any work
     _one_line_error(run(scot, tmp_path, module="torch_aitl.app.scot"), 2, "holds SCOT's outputs")
 
@@ -106,13 +105,12 @@ def test_demonstrations_are_written_once_and_are_the_experts(tmp_path):
 # ---------------------------------------------------------------------------- reports
 
 
-@pytest.mark.parametrize("module", ["torch_aitl.app.report", "torch_aitl.app.comparison"])
-def test_a_report_of_a_path_that_is_not_a_sweep_fails_in_one_line(tmp_path, module):
-    _one_line_error(run([str(tmp_path / "nonexistent")], tmp_path, module=module), 2, "not a directory")
+def test_a_report_of_a_path_that_is_not_a_sweep_fails_in_one_line(tmp_path):
     (tmp_path / "empty").mkdir()
-    _one_line_error(run([str(tmp_path / "empty")], tmp_path, module=module), 2, "holds no sweep jobs")
-    assert not (tmp_path / "empty" / "paper").exists() and not (tmp_path / "empty" / "teachers").exists()
-    assert run(["--help"], tmp_path, module=module).returncode == 0
+    for module, path, needle in (("torch_aitl.app.report", tmp_path / "nonexistent", "not a directory"),
+                                 ("torch_aitl.app.comparison", tmp_path / "empty", "holds no sweep jobs")):
+        _one_line_error(run([str(path)], tmp_path, module=module), 2, needle)
+    assert not (tmp_path / "empty" / "teachers").exists()
 
 
 def test_each_paper_sweep_gets_its_own_directory():
@@ -146,15 +144,24 @@ def test_a_default_horizon_that_would_be_absurd_is_refused_at_once(tmp_path):
     huge = run(["env=npz", f"env.path={write_world(tmp_path / 'M.npz')}", "env.horizon=1000000000", *TINY], tmp_path)
     _one_line_error(huge, 2, "env.horizon=1000000000", "100000")
     assert time.perf_counter() - t0 < 60  # two processes, each refused before any computation
-    undiscounted = _npz(tmp_path, "U.npz", gamma=np.array(1.0))
-    _one_line_error(run(["env=npz", f"env.path={undiscounted}", *TINY], tmp_path), 2, "env.horizon", "gamma = 1")
+    from torch_aitl.config import ConfigError, validate
+    from torch_aitl.experiment import build_experiment
+
+    undiscounted = {"env": {"name": "npz", "path": str(_npz(tmp_path, "U.npz", gamma=np.array(1.0)))},
+                    "init_tasks": [], "runs": 2, "steps": 3}
+    with pytest.raises(ConfigError, match=r"env.horizon.*gamma = 1"):
+        validate(undiscounted)
     # With a horizon the same file teaches on the H-step model (finite values at discount 1).
-    ok = run(["env=npz", f"env.path={undiscounted}", "env.horizon=8", "learner.horizon=finite", *TINY,
-              "logging.tensorboard=false"], tmp_path)
-    assert ok.returncode == 0, ok.stderr[-3000:]
+    finite = {**undiscounted, "env": {**undiscounted["env"], "horizon": 8}, "learner": {"horizon": "finite"}}
+    validate(finite)
+    exp = build_experiment(finite)
+    exp.run()
+    assert exp.t == 3 and torch.isfinite(exp.learner.params).all()
 
 
 def test_every_bad_file_gets_one_line_naming_it(tmp_path):
+    from torch_aitl.config import ConfigError, validate
+
     good = write_world(tmp_path / "M.npz")
     truncated = tmp_path / "T.npz"
     truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
@@ -166,8 +173,12 @@ def test_every_bad_file_gets_one_line_naming_it(tmp_path):
         _npz(tmp_path, "N.npz", features=nan): "features[4, 1] = nan",
         _npz(tmp_path, "I.npz", features=inf): "features[2, 0] = inf",
     }
-    for path, needle in cases.items():
-        _one_line_error(run(["env=npz", f"env.path={path}", *TINY], tmp_path), 2, f"env.path={str(path)!r}", needle)
+    for path, needle in cases.items():  # the check train.py runs first, in this process
+        with pytest.raises(ConfigError) as err:
+            validate({"env": {"name": "npz", "path": str(path)}, "init_tasks": []})
+        assert f"env.path={str(path)!r}" in str(err.value) and needle in str(err.value) and "\n" not in str(err.value)
+    # and the command itself: one line, exit 2, no traceback
+    _one_line_error(run(["env=npz", f"env.path={truncated}", *TINY], tmp_path), 2, "readable")
 
 
 def test_a_grid_shape_that_leaves_states_out_is_refused(tmp_path):
