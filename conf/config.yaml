@@ -17,6 +17,21 @@ defaults:
   - override hydra/launcher: batched
 
 hydra:
+  callbacks:  # a -m sweep refused for a bad job option leaves no directory behind
+    sweep_started:
+      _target_: torch_aitl.app.cli.SweepStarted
+  # --help: the header, the groups, every key with its value and what it means, the footer
+  # (the template is made by torch_aitl/app/cli.py).
+  help:
+    app_name: aitl-train
+    header: |-
+      aitl-train (python train.py in a clone): teach sequential MCE-IRL learners (docs/runs.md).
+      Usage: aitl-train [group=option ...] [key=value ...]      sweeps: aitl-train -m teacher=assistive,agnostic
+      Writes metrics.csv, summary.json, TensorBoard, figures and checkpoints; resume=<dir> continues a run.
+    footer: |-
+      Exit status: 0 finished; 2 a bad option, file or directory (one line); 3 the run directory is in use;
+      128 + N interrupted by signal N after a checkpoint. --cfg job prints the composed config; --hydra-help Hydra's flags.
+    template: ${aitl_help:train}
   job:
     chdir: false
   # Run directories never collide: microseconds and the process id (two runs started in the same

@@ -6,6 +6,20 @@ defaults:
   - _self_
   - experiment: null
 hydra:
+  callbacks:  # a -m sweep refused for a bad job option leaves no directory behind
+    sweep_started:
+      _target_: torch_aitl.app.cli.SweepStarted
+  # --help: the header, the groups, every key with its value and what it means, the footer
+  # (the template is made by torch_aitl/app/cli.py).
+  help:
+    app_name: aitl-scot
+    header: |-
+      aitl-scot: SCOT's minimal teaching set (Brown and Niekum 2019) on any world, against random sets.
+      Usage: aitl-scot [env=...] [key=value ...]      the paper's table: aitl-scot experiment=scot_paper
+    footer: |-
+      Exit status: 0 done; 2 a bad option (one line); 3 the directory is in use.
+      --cfg job prints the composed config; --hydra-help Hydra's flags.
+    template: ${aitl_help:scot}
   # Never an earlier run's directory (microseconds and the process id); SCOT writes .hydra/ itself
   # once it holds the directory's lock, and the log file opens only if something is logged.
   run:

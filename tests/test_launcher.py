@@ -94,7 +94,7 @@ def test_the_paper_sweep_batches_and_its_report_still_runs(tmp_path):
     assert "paper report" in res.stdout and (sweep / "paper" / "table.md").exists()
 
 
-def test_an_interrupted_batched_sweep_checkpoints_every_job_and_each_resumes_alone(tmp_path, sweep_and_alone):
+def test_an_interrupted_batched_sweep_checkpoints_every_job_and_resumes_as_one_program(tmp_path, sweep_and_alone):
     base, _ = sweep_and_alone
     sweep = tmp_path / "sweep"
     proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "-m", f"hydra.sweep.dir={sweep}",
@@ -107,12 +107,23 @@ def test_an_interrupted_batched_sweep_checkpoints_every_job_and_each_resumes_alo
     steps = [load_checkpoint(str(sweep / str(j) / "checkpoint.pt"))["step"] for j in (0, 1)]
     assert steps[0] == steps[1] < 200  # both stopped at the same step, neither finished
     assert not any((sweep / str(j) / "summary.json").exists() for j in (0, 1))
-    assert out.count("interrupted (SIGTERM)") == 2
+    assert out.count("interrupted (SIGTERM)") == 2 and f"-m resume={sweep} " in out
+    # The jobs' own directories, as a sweep: they stopped together, so they resume as one program again.
+    res = _train(tmp_path, "-m", f"resume={sweep / '0'},{sweep / '1'}", "logging.figures=true")
+    assert res.returncode == 0, res.stderr
+    assert "Jobs #0, #1: one batched program" in res.stdout + res.stderr
     for j in (0, 1):
-        res = _train(tmp_path, f"resume={sweep / str(j)}", "logging.figures=true")
-        assert res.returncode == 0, res.stderr
         assert (sweep / str(j) / "metrics.csv").read_bytes() == (base / f"alone{j}" / "metrics.csv").read_bytes()
-        assert json.loads((sweep / str(j) / "summary.json").read_text())["processes"] == 2
+        summary = json.loads((sweep / str(j) / "summary.json").read_text())
+        assert summary["processes"] == 2 and summary["finished"]
+        assert (sweep / str(j) / "convergence.png").exists()
+    assert not (tmp_path / "multirun").exists()  # the resumed jobs wrote into their own directories only
+    # The sweep resumed as a sweep: every job already finished, nothing changes.
+    before = {j: (sweep / str(j) / "metrics.csv").read_bytes() for j in (0, 1)}
+    res = _train(tmp_path, "-m", f"resume={sweep}")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("already finished") == 2
+    assert before == {j: (sweep / str(j) / "metrics.csv").read_bytes() for j in (0, 1)}
 
 
 def test_a_batched_group_with_a_bad_config_runs_nothing(tmp_path):

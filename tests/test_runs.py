@@ -133,9 +133,85 @@ def test_an_interrupted_sweep_exits_with_the_signal_and_runs_no_further_job(tmp_
                   *FAST[1:])
     wait_for_checkpoint(sweep / "0" / "checkpoint.pt", 2, proc)
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
+    out, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert not (sweep / "1").exists() and not (sweep / "0" / "summary.json").exists()
+    assert f"Continue with: python train.py -m resume={sweep} " in out
+    # Resumed as a sweep: job 0 continues from its checkpoint, job 1 (never started) runs anew.
+    res = _train(tmp_path, "-m", f"resume={sweep}")
+    assert res.returncode == 0, res.stderr
+    summaries = [json.loads((sweep / str(j) / "summary.json").read_text()) for j in (0, 1)]
+    assert [s["finished"] for s in summaries] == [True, True] and [s["processes"] for s in summaries] == [2, 1]
+    assert [s["teacher"] for s in summaries] == ["agnostic", "assistive"] and not (tmp_path / "multirun").exists()
+    assert read_metrics(str(sweep / "1" / "metrics.csv"))["assistive"]["step"].shape == (151, 4)
+
+
+# ---------------------------------------------------------------------------- signals and disks
+
+
+def test_an_interrupt_during_set_up_leaves_a_directory_the_same_command_reuses(tmp_path):
+    run_dir = tmp_path / "run"
+    slow_setup = ["learner.init.method=gradient", "learner.init.iters=500000", "runs=2", "logging.progress=false"]
+    proc = _popen(tmp_path, f"hydra.run.dir={run_dir}", "steps=2", *slow_setup)
+    deadline = time.time() + 120
+    while not (run_dir / ".hydra").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)  # inside the initial fit
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGINT, err
+    assert "Traceback" not in err and err.strip().splitlines() == [err.strip()]
+    assert f"during set-up, before the first checkpoint, in {run_dir}: nothing to resume" in err
+    assert f"hydra.run.dir={run_dir} uses the directory again" in err
+    assert sorted(p.name for p in run_dir.iterdir()) == [".lock"]
+    res = _train(tmp_path, f"hydra.run.dir={run_dir}", "steps=2", *FAST, "logging.figures=false")
+    assert res.returncode == 0, res.stderr
+
+
+def test_signals_while_a_run_stops_never_print_a_traceback(tmp_path):
+    """INT, INT, TERM in quick succession: the first stops the run after its step, the others are
+    noted while it writes its checkpoint, figures and summary; the checkpoint matches the logs."""
+    import hashlib
+
+    run_dir = tmp_path / "run"
+    proc = _popen(tmp_path, f"hydra.run.dir={run_dir}", "steps=5000", "logging.flush_every=1",
+                  "logging.flush_seconds=0", *FAST)
+    wait_for_checkpoint(run_dir / "checkpoint.pt", 3, proc)
+    for sig in (signal.SIGINT, signal.SIGINT, signal.SIGTERM):
+        proc.send_signal(sig)
+        time.sleep(0.03)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode in (128 + signal.SIGINT, 128 + signal.SIGTERM), err
+    assert "Traceback" not in err + out and "interrupted (SIGINT) at step" in out
+    log = load_checkpoint(str(run_dir / "checkpoint.pt"))["log"]
+    data = (run_dir / "metrics.csv").read_bytes()
+    assert len(data) == log["bytes"] and hashlib.sha256(data).hexdigest() == log["sha256"]
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (Linux) to fill the disk")
+def test_a_full_disk_is_one_line_and_leaves_the_last_checkpoint_and_no_temporary_file(tmp_path, partial_and_full):
+    cut, full = partial_and_full
+    run_dir = tmp_path / "run"
+    shutil.copytree(cut, run_dir)
+    before = (run_dir / "checkpoint.pt").read_bytes()
+    (run_dir / "checkpoint.pt.tmp").symlink_to("/dev/full")  # the next checkpoint's write: ENOSPC
+    res = _train(tmp_path, f"resume={run_dir}")
+    assert res.returncode == 2 and res.stderr.strip().splitlines() == [res.stderr.strip()]
+    assert res.stderr.startswith(f"error: cannot write {run_dir / 'checkpoint.pt'}: No space left on device; "
+                                 f"the last checkpoint is intact: make room, then resume={run_dir}")
+    assert not os.path.lexists(run_dir / "checkpoint.pt.tmp") and (run_dir / "checkpoint.pt").read_bytes() == before
+    res = _train(tmp_path, f"resume={run_dir}")  # room again: the run finishes as if never stopped
+    assert res.returncode == 0, res.stderr
+    assert (run_dir / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()
+
+
+def test_a_directory_that_cannot_be_made_is_one_line(tmp_path):
+    (tmp_path / "afile").write_text("")
+    for cmd in ([str(ROOT / "train.py"), "steps=2"], ["-m", "torch_aitl.app.fit", "env=car", "demos=D.npz"]):
+        res = subprocess.run([sys.executable, *cmd, f"hydra.run.dir={tmp_path / 'afile' / 'run'}"], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=300, env=ENV)
+        assert res.returncode == 2 and res.stderr.strip().splitlines() == [res.stderr.strip()], res.stderr
+        assert res.stderr.startswith(f"error: cannot use {tmp_path / 'afile' / 'run'}: Not a directory")
 
 
 # ---------------------------------------------------------------------------- resume overrides
@@ -368,6 +444,26 @@ def test_a_tabular_world_is_sized_once_built_and_refused_before_its_target(tmp_p
     monkeypatch.setattr(runner, "build_experiment", lambda *a, **k: pytest.fail("built past the memory check"))
     with pytest.raises(ValueError, match=r"runs=100000 .*needs about [0-9.]+ GiB .*2\.0 GiB available"):
         run(big, str(tmp_path / "run"))
+
+
+def test_a_finite_horizon_is_sized_and_a_long_one_refused_naming_the_horizon(tmp_path, monkeypatch):
+    from torch_aitl.experiment import build_world
+
+    world_cfg = ["env=npz", f"env.path={_grid_npz(tmp_path / 'g.npz')}", "steps=3", "learner.horizon=finite"]
+    sizes = {}
+    for H in (1000, 2000, 99999):
+        cfg = _compose([*world_cfg, f"env.horizon={H}"])
+        sizes[H] = resources.estimate_memory(cfg, build_world(cfg))
+    world = build_world(_compose(world_cfg))
+    S, A = world.mdp.num_states, world.mdp.num_actions
+    assert sizes[2000] - sizes[1000] >= 30 * 1000 * S * (A + 2) * 8  # the (H, S, A) tables of every run
+    infinite = _compose([*world_cfg[:-1], "env.horizon=99999"])
+    assert resources.estimate_memory(infinite, build_world(infinite)) < sizes[1000]  # no time-indexed tables
+    monkeypatch.setattr(resources, "available_memory", lambda: 2 << 30)
+    monkeypatch.setattr(runner, "build_experiment", lambda *a, **k: pytest.fail("built past the memory check"))
+    with pytest.raises(ValueError, match=r"^env.horizon=99999 with learner.horizon=finite .*needs about [0-9.]+ GiB "
+                                         r".*available; lower env.horizon or runs, or learner.horizon=infinite$"):
+        run(_compose([*world_cfg, "env.horizon=99999"]), str(tmp_path / "run"))
 
 
 @pytest.mark.slow  # the refusal itself: test_a_tabular_world_is_sized_once_built_and_refused_before_its_target

@@ -373,30 +373,37 @@ def build_world(cfg: Any, *, shared: dict | None = None) -> World:
     return _memo(shared, _world_key(c), lambda: make_world(c.env, dtype=c.torch_dtype, device=c.device))
 
 
-def build_experiment(cfg: Any, run_ids: list[int] | None = None, *, shared: dict | None = None) -> Experiment:
+def build_experiment(cfg: Any, run_ids: list[int] | None = None, *, shared: dict | None = None,
+                     progress: Callable[[str], None] | None = None) -> Experiment:
     """Build an :class:`Experiment` from a config (a Hydra config, a mapping or a
     :class:`~torch_aitl.config.Config`; checked by :func:`~torch_aitl.config.load_config` first).
 
     ``run_ids``: which runs (their random streams) to build, default ``range(runs)``.
     ``shared``: a cache that :func:`build_experiments` passes to reuse the world, target and
     initial parameters across experiments with the same sections of the config.
+    ``progress``: called with the name of each part of the set-up as it starts (``"world"``,
+    ``"target"``, ``"initial fit"``, ``"teacher"``), e.g. to show a long set-up's progress.
     """
+    step = progress if progress is not None else (lambda name: None)
     c = load_config(cfg)
     device = c.device
     run_ids = list(range(c.runs)) if run_ids is None else list(run_ids)
     R = len(run_ids)
     world_key = _world_key(c)
+    step("world")
     world = build_world(c, shared=shared)
     mdp = world.mdp
     streams = RunStreams(c.seed, run_ids, device=device)
     starts = init_starts(world, c.init_tasks)
     H = model_horizon(c, world)
+    step("target")
     if c.reward.neural:
         target, learner = _neural_parts(c, world, starts, streams, R)
     else:
         target_key = world_key + ("target", repr(c.expert), c.learner.radius) + (() if H is None else ("horizon", H))
         target = _memo(shared, target_key, lambda: linear_target_from_config(c, world, horizon=H))
         init = c.learner.init
+        step("initial fit")
 
         def first_params() -> Tensor:
             return pretrain_linear(mdp, target, starts, runs=R, method=init.method, lr=init.lr, iters=init.iters,
@@ -409,6 +416,7 @@ def build_experiment(cfg: Any, run_ids: list[int] | None = None, *, shared: dict
         kw = dict(eta=learner_eta(c, mdp, H), schedule=c.learner.schedule, radius=c.learner.radius,
                   eval_reward=target.true_reward, warmup_steps=c.learner.warmup_steps, warmup_eta=c.learner.warmup_eta)
         learner = (SequentialMCEIRL(mdp, lam1, **kw) if H is None else FiniteHorizonMCEIRL(mdp, lam1, horizon=H, **kw))
+    step("teacher")
     ctx = TeachingContext(mdp, target, torch.nonzero(mdp.initial > 0).squeeze(-1), world.horizon, c.steps, streams,
                           occupancy=demo_occupancies if learner.needs_occupancy else None)
     teacher = make_teacher(c.teacher.name, ctx, **c.teacher.options())

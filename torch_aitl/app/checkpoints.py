@@ -10,6 +10,7 @@ overrides that would change the saved run; :func:`verify_metrics` makes ``metric
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 from typing import Any, Sequence
 
@@ -49,9 +50,17 @@ def save_checkpoint(path: str, exp: Experiment, cfg_yaml: str, *, log: dict | No
         "timing": timing or {},
         "format": FORMAT,
     }
+    buf = io.BytesIO()
+    torch.save(state, buf)  # in memory first: a failed write is then the file system's OSError (ENOSPC, EROFS)
     tmp = path + ".tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(buf.getbuffer())
+        os.replace(tmp, path)
+    except OSError as err:
+        if os.path.lexists(tmp):
+            os.remove(tmp)  # the last good checkpoint stays; no partial file is left
+        raise OSError(err.errno, err.strerror or str(err), path) from err
 
 
 def load_checkpoint(path: str) -> dict:
@@ -152,11 +161,16 @@ def verify_metrics(path: str, log: dict, teacher: str, run_ids: list[int], ckpt:
     # Whatever was there, the file now holds exactly the checkpoint's rows.
     if note is not None or os.path.getsize(path) != len(expected):
         tmp = path + ".tmp"
-        with open(tmp, "wb") as f:
-            f.write(expected)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "wb") as f:
+                f.write(expected)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except OSError as err:
+            if os.path.lexists(tmp):
+                os.remove(tmp)
+            raise OSError(err.errno, err.strerror or str(err), path) from err
     return (steps, tasks, values), note
 
 

@@ -23,6 +23,7 @@ from ..config import DTYPES, ExpertConfig, build_section, load_group
 from ..demonstrations import sample_trajectories, save_demonstrations
 from ..envs.tabular_config import MAX_HORIZON
 from ..targets import expert_policy_for
+from .cli import hydra_command, register_help
 from .config import register
 
 __all__ = ["DemosConfig", "load_demos_config", "write_demonstrations", "main"]
@@ -97,7 +98,14 @@ def _register_demos() -> None:
     ConfigStore.instance().store(name="demos_config", node={
         "defaults": [{"env": "car"}, "_self_"], **node,
         "hydra": {"run": {"dir": "."}, "output_subdir": None, "job": {"chdir": False},
-                  "job_logging": {"handlers": {"file": {"delay": True}}}}})
+                  "job_logging": {"handlers": {"file": {"delay": True}}},
+                  "help": {"app_name": "aitl-demos", "template": "${aitl_help:demos}",
+                           "header": "aitl-demos: sample demonstrations of a world's expert (or uniform policy) "
+                                     "into an .npz file that aitl-fit and env=npz read.\n"
+                                     "Usage: aitl-demos env=... n=100 horizon=20 out=D.npz [key=value ...]",
+                           "footer": "Exit status: 0 written; 2 a bad option (one line). The file is written "
+                                     "whole or not at all.\n--cfg job prints the composed config; "
+                                     "--hydra-help Hydra's flags."}}})
 
 
 def main() -> None:
@@ -106,6 +114,7 @@ def main() -> None:
 
     register()
     _register_demos()
+    register_help()
 
     @hydra.main(version_base="1.3", config_path=None, config_name="demos_config")
     def app(cfg) -> None:
@@ -118,7 +127,7 @@ def main() -> None:
         print(f"wrote {written['n']} demonstrations ({c.policy}, at most {written['horizon']} steps, "
               f"{written['mean_length']:.1f} on average) to {written['out']}")
 
-    app()
+    hydra_command(app)
 
 
 if __name__ == "__main__":

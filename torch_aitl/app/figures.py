@@ -22,9 +22,10 @@ __all__ = ["FigureDrawer"]
 
 
 def _start_worker() -> None:
-    # A Ctrl-C meant for the run reaches the whole process group: the run handles it (it stops
-    # after a checkpoint); the worker lets it pass and ends when the run shuts the pool down.
+    # A Ctrl-C (or a SIGTERM) meant for the run reaches the whole process group: the run handles
+    # it (it stops after a checkpoint); the worker lets it pass and ends when the run shuts the pool down.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _warm_up() -> None:

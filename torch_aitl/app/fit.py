@@ -25,6 +25,7 @@ from ..envs.tabular_config import NpzEnvConfig, required
 from ..fit import ADVICE, HISTORY_COLUMNS, FitOptions, FitResult, fit_reward
 from ..irl_benchmark import fit_evd
 from ..mdp import Tensor
+from .cli import hydra_command, register_help
 from .config import register
 from .rundir import hold_output_dir, register_resolvers
 
@@ -373,6 +374,7 @@ def main() -> None:
     register()
     _register_fit()
     register_resolvers()
+    register_help()
 
     @hydra.main(version_base="1.3", config_path="pkg://torch_aitl.conf", config_name="fit")
     def app(cfg) -> None:
@@ -408,7 +410,7 @@ def main() -> None:
                 sys.exit(1)
         lock.release()  # held while the fit wrote its directory (an exit above releases it with the process)
 
-    app()
+    hydra_command(app)
 
 
 if __name__ == "__main__":

@@ -117,8 +117,11 @@ class Job:
         if self.tb is not None:
             self.tb.close()
         exp, name = self.exp, signal.Signals(signum).name
+        sweep = os.path.dirname(os.path.abspath(self.out_dir))
+        how = (f"-m resume={sweep} (every unfinished job of the sweep)"
+               if os.path.exists(os.path.join(sweep, "multirun.yaml")) else f"resume={self.out_dir}")
         print(f"interrupted ({name}) at step {exp.t}/{exp.steps}; logs written, checkpoint at step {exp.t}. "
-              f"Continue with: python train.py resume={self.out_dir}")
+              f"Continue with: python train.py {how}")
         return {"interrupted": True, "signal": name, "signal_number": int(signum), "step": exp.t,
                 "steps": exp.steps, "out_dir": self.out_dir}
 

@@ -18,6 +18,7 @@ import copy
 import json
 import logging
 import os
+import signal
 import sys
 import traceback
 from dataclasses import dataclass
@@ -27,9 +28,9 @@ from typing import Any, Sequence
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from . import STARTED
-from .rundir import RunDirLocked, claim_run_dir, lock_run_dir, write_job_config
+from .rundir import RunDirLocked, cannot_write, claim_run_dir, lock_run_dir, remove_unused_sweep_dir, write_job_config
 
-__all__ = ["BATCHABLE", "JobSpec", "headline", "run_jobs", "batch_key", "launch"]
+__all__ = ["BATCHABLE", "JobSpec", "headline", "run_jobs", "batch_key", "launch", "resume_sweep_argv", "resume_target"]
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,28 @@ def headline(summary: dict) -> str:
     return "done: " + ", ".join(parts)
 
 
+def _setup_interrupted(specs: Sequence[JobSpec], signum: int) -> None:
+    """Exit ``128 + signum`` after a signal during set-up: a new run's directory is emptied of what
+    the set-up wrote (no checkpoint yet), so that the same command may use it again."""
+    from .checkpoints import CHECKPOINT
+
+    dirs = []
+    for spec in specs:
+        if not spec.cfg.get("resume") and not os.path.exists(os.path.join(spec.out_dir, CHECKPOINT)):
+            claim_run_dir(spec.out_dir, overwrite=True)
+        dirs.append(spec.out_dir)
+    name = signal.Signals(signum).name
+    resumes = [s.out_dir for s in specs if s.cfg.get("resume")]
+    sweep = os.path.dirname(os.path.abspath(dirs[0]))
+    if resumes:
+        what = f"its checkpoint is unchanged; continue with resume={resumes[0]}"
+    elif os.path.exists(os.path.join(sweep, "multirun.yaml")):
+        what = f"nothing to resume; python train.py -m resume={sweep} runs the sweep's unfinished jobs there"
+    else:
+        what = f"nothing to resume; the same command with hydra.run.dir={dirs[0]} uses the directory again"
+    _fail(128 + signum, f"interrupted ({name}) during set-up, before the first checkpoint, in {', '.join(dirs)}: {what}")
+
+
 def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: dict | None = None) -> list[dict]:
     """Run the jobs as one program (one job: ``train.py``'s run); returns their summaries.
 
@@ -79,74 +102,165 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: 
 
     from ..config import ConfigError, validate
     from .resources import check_memory
-    from .runner import run, run_many
+    from .runner import SetupInterrupted, Signals, run, run_many
 
     locks = []
-    try:
+    with Signals() as signals:  # set-up: a signal stops at once (the loop's own: run_many)
         try:
-            for spec in specs:  # writes nothing: a batch with a bad config leaves no directory behind
-                validate(spec.cfg)
-        except ValueError as err:  # ConfigError and the checks that raise ValueError
-            _fail(2, f"error: {err}")
-        for spec in specs:
             try:
-                locks.append(lock_run_dir(spec.out_dir))  # before anything is written into the directory
-            except RunDirLocked as err:
-                _fail(3, f"error: {err}")
-        for spec in specs:  # no output is ever replaced unless overwrite=true says so
-            if spec.cfg.get("resume"):
-                if spec.cfg.get("overwrite"):
-                    _fail(2, "error: overwrite=true and resume= contradict each other: a resume continues the "
-                             "run in its directory; drop one of them")
-                continue
-            try:
-                claim_run_dir(spec.out_dir, overwrite=bool(spec.cfg.get("overwrite")))
-            except ValueError as err:
+                for spec in specs:  # writes nothing: a batch with a bad config leaves no directory behind
+                    validate(spec.cfg)
+            except ValueError as err:  # ConfigError and the checks that raise ValueError
                 _fail(2, f"error: {err}")
-        try:
-            torch.set_num_threads(int(specs[0].cfg.threads))
-            if len(specs) == 1:
-                spec = specs[0]
-                if not spec.cfg.get("resume"):
-                    check_memory(spec.cfg)  # also in run(); here so that a refused run leaves no .hydra/ behind
-                    write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
-                summaries = [run(spec.cfg, spec.out_dir, overrides=spec.overrides, started=started)]
-            else:
-                check_memory([s.cfg for s in specs])
-                for spec in specs:
-                    write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
-                summaries = run_many([s.cfg for s in specs], [s.out_dir for s in specs], started=started,
-                                     shared=worlds)
-        except (ConfigError, ValueError) as err:
-            _fail(2, f"error: {err}")
-        except Exception:  # noqa: BLE001 - a sweep must stop here, not go on to the next job
-            traceback.print_exc()
-            _fail(1, f"error: the run failed; outputs so far: {', '.join(s.out_dir for s in specs)}")
-        interrupted = [s for s in summaries if s.get("interrupted")]
-        for spec, summary in zip(specs, summaries):
-            if summary.get("interrupted"):
-                print(f"outputs: {spec.out_dir} (interrupted at step {summary['step']}/{summary['steps']})")
-            else:
-                print(headline(summary))
-                print(f"outputs: {spec.out_dir}")
-        if interrupted:
-            sys.exit(128 + interrupted[0]["signal_number"])
-        return summaries
-    finally:
-        for lock in locks:
-            lock.release()
+            for spec in specs:
+                try:
+                    locks.append(lock_run_dir(spec.out_dir))  # before anything is written into the directory
+                except RunDirLocked as err:
+                    _fail(3, f"error: {err}")
+                except OSError as err:  # a read-only or missing parent directory
+                    _fail(2, f"error: {cannot_write(err)}")
+            for spec in specs:  # no output is ever replaced unless overwrite=true says so
+                if spec.cfg.get("resume"):
+                    if spec.cfg.get("overwrite"):
+                        _fail(2, "error: overwrite=true and resume= contradict each other: a resume continues the "
+                                 "run in its directory; drop one of them")
+                    continue
+                try:
+                    claim_run_dir(spec.out_dir, overwrite=bool(spec.cfg.get("overwrite")))
+                except ValueError as err:
+                    _fail(2, f"error: {err}")
+            try:
+                torch.set_num_threads(int(specs[0].cfg.threads))
+                if len(specs) == 1:
+                    spec = specs[0]
+                    if not spec.cfg.get("resume"):
+                        check_memory(spec.cfg)  # also in run(); here so that a refused run leaves no .hydra/ behind
+                        write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
+                    signals.phase = "finish"  # from here the run's own handling (run_many's)
+                    summaries = [run(spec.cfg, spec.out_dir, overrides=spec.overrides, started=started)]
+                else:
+                    fresh = [s for s in specs if not s.cfg.get("resume")]  # else all resume (launch's groups)
+                    if fresh:
+                        check_memory([s.cfg for s in fresh])
+                    for spec in fresh:
+                        write_job_config(spec.out_dir, spec.cfg, spec.hydra_cfg)
+                    signals.phase = "finish"
+                    summaries = run_many([s.cfg for s in specs], [s.out_dir for s in specs],
+                                         overrides=[s.overrides for s in specs], started=started, shared=worlds)
+            except (ConfigError, ValueError) as err:
+                _fail(2, f"error: {err}")
+            except (SetupInterrupted, KeyboardInterrupt) as err:
+                _setup_interrupted(specs, getattr(err, "signum", signal.SIGINT))
+            except OSError as err:  # a full disk, a read-only directory: the file and the reason
+                from .checkpoints import CHECKPOINT
+
+                kept = [s.out_dir for s in specs if os.path.exists(os.path.join(s.out_dir, CHECKPOINT))]
+                if not err.filename:
+                    err.filename = specs[0].out_dir if len(specs) == 1 else "the run directories"
+                _fail(2, f"error: {cannot_write(err)}" + (
+                    f"; the last checkpoint is intact: make room, then resume={kept[0]}" if kept else ""))
+            except Exception:  # noqa: BLE001 - a sweep must stop here, not go on to the next job
+                traceback.print_exc()
+                _fail(1, f"error: the run failed; outputs so far: {', '.join(s.out_dir for s in specs)}")
+            interrupted = [s for s in summaries if s.get("interrupted")]
+            for spec, summary in zip(specs, summaries):
+                if summary.get("interrupted"):
+                    print(f"outputs: {spec.out_dir} (interrupted at step {summary['step']}/{summary['steps']})")
+                else:
+                    print(headline(summary))
+                    print(f"outputs: {spec.out_dir}")
+            if interrupted:
+                sys.exit(128 + interrupted[0]["signal_number"])
+            return summaries
+        except SetupInterrupted as err:  # while checking, locking or claiming the directories
+            _setup_interrupted(specs, err.signum)
+        finally:
+            for lock in locks:
+                lock.release()
 
 
 # ----------------------------------------------------------------------------- the launcher
 
 
+def resume_sweep_argv(args: Sequence[str]) -> list[str]:
+    """The command line that resumes a sweep: ``-m resume=<sweep dir>`` becomes that sweep's own
+    overrides (from its ``multirun.yaml``) with ``hydra.sweep.dir=<sweep dir>`` and
+    ``resume=<sweep dir>``, so that Hydra expands the same jobs into the same directories and
+    :func:`launch` resumes each unfinished one (:func:`_resume_jobs`). Any other command line is
+    returned unchanged; the other overrides given (e.g. ``logging.progress=false``) come last."""
+    args = list(args)
+    multirun = any(a in ("-m", "--multirun") for a in args)
+    resumes = [a for a in args if a.startswith("resume=")]
+    if not multirun or len(resumes) != 1:
+        return args
+    sweep_dir = resumes[0].partition("=")[2]
+    saved_path = os.path.join(sweep_dir, "multirun.yaml")
+    if "," in sweep_dir or not os.path.isfile(saved_path):
+        return args  # resume=D/0,D/1 (a sweep over run directories) or one run: as given
+    saved = OmegaConf.load(saved_path).hydra.overrides
+    task = [o for o in saved.task if not o.startswith(("resume=", "overwrite="))]
+    hydra_ovs = [o for o in saved.hydra if not o.startswith(("hydra.sweep.dir=", "hydra.mode="))]
+    rest = [a for a in args if a not in ("-m", "--multirun") and not a.startswith("resume=")]
+    return ["-m", *hydra_ovs, *task, f"hydra.sweep.dir={sweep_dir}", f"resume={sweep_dir}", *rest]
+
+
+def resume_target(resume: str, sweep_dir: str, job_dir: str) -> tuple[str | None, str]:
+    """``(resume, run directory)`` of a sweep job whose config says ``resume``: in a resumed sweep
+    (``resume`` is the job's own sweep directory) a job with a checkpoint resumes it and a job that
+    never reached one runs anew (``None``) in its directory; a job whose ``resume`` is a run
+    directory (``-m resume=D/0,D/1``) continues that run in that directory, as ``resume=`` alone does."""
+    from .checkpoints import CHECKPOINT
+
+    if os.path.realpath(str(resume)) == os.path.realpath(str(sweep_dir)):
+        return (job_dir if os.path.exists(os.path.join(job_dir, CHECKPOINT)) else None), job_dir
+    return os.path.abspath(str(resume)), os.path.abspath(str(resume))
+
+
+def _resume_jobs(sweep_cfgs: Sequence[DictConfig], task_cfgs: Sequence[DictConfig]) -> None:
+    """Point each job with a ``resume`` at the run it continues (:func:`resume_target`), in place."""
+    for sweep_cfg, task in zip(sweep_cfgs, task_cfgs):
+        if not task.get("resume"):
+            continue
+        sweep_dir = os.path.abspath(str(sweep_cfg.hydra.sweep.dir))
+        resume, run_dir = resume_target(task.resume, sweep_dir, os.path.join(sweep_dir, str(sweep_cfg.hydra.sweep.subdir)))
+        with read_write(sweep_cfg.hydra.sweep), open_dict(sweep_cfg.hydra.sweep):
+            sweep_cfg.hydra.sweep.subdir = run_dir  # absolute: Hydra's job directory is the run's own
+        for cfg in (sweep_cfg, task):
+            with read_write(cfg), open_dict(cfg):
+                cfg.resume = resume
+
+
+def _resume_key(task_cfg: DictConfig) -> str | None:
+    """Resumed jobs run as one program only if they stopped together (one batched program's jobs:
+    the same step and generator state) and none has finished; ``None``: the job runs alone."""
+    import hashlib
+
+    from .checkpoints import CHECKPOINT, load_checkpoint
+
+    run_dir = str(task_cfg.resume)
+    try:
+        state = load_checkpoint(os.path.join(run_dir, CHECKPOINT))
+    except Exception:  # noqa: BLE001 - the resume itself reports what is wrong with it
+        return None
+    if os.path.exists(os.path.join(run_dir, "summary.json")):
+        return None
+    rng = hashlib.sha256(state["rng"]["torch"].numpy().tobytes()).hexdigest()
+    return f"resume@{int(state['step'])}:{rng}"
+
+
 def batch_key(task_cfg: DictConfig) -> str | None:
     """What a job must share with others to run in one batched program (``None``: it runs alone).
 
-    Everything but :data:`BATCHABLE`; a resume always runs alone (it continues one saved run).
+    Everything but :data:`BATCHABLE`. A resume continues its saved run: it batches only with
+    resumes of runs that stopped together (:func:`_resume_key`), never with new runs.
     """
     if task_cfg.get("resume"):
-        return None
+        stopped = _resume_key(task_cfg)
+        if stopped is None:
+            return None
+        task_cfg = copy.deepcopy(task_cfg)
+        with read_write(task_cfg), open_dict(task_cfg):
+            task_cfg.resume = stopped
     try:
         plain = OmegaConf.to_container(task_cfg, resolve=True)
     except Exception:  # noqa: BLE001 - an unresolvable config: let the job run alone and report it
@@ -193,7 +307,8 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
     setup_globals()
     config, ctx, task_function = launcher.config, launcher.hydra_context, launcher.task_function
     configure_log(config.hydra.hydra_logging, config.hydra.verbose)
-    Path(str(config.hydra.sweep.dir)).mkdir(parents=True, exist_ok=True)
+    sweep_dir = Path(str(config.hydra.sweep.dir))
+    sweep_dir.mkdir(parents=True, exist_ok=True)
     log.info(f"Launching {len(job_overrides)} jobs locally (batched where they can be)")
 
     sweep_cfgs = []
@@ -213,6 +328,7 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
         return task
 
     task_cfgs = [task_cfg_of(c) for c in sweep_cfgs]  # one copy each: the key, the memory check, the job
+    _resume_jobs(sweep_cfgs, task_cfgs)
 
     def key_of(i: int) -> str | None:
         if sweep_cfgs[i].hydra.job.get("chdir"):
@@ -264,4 +380,5 @@ def launch(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: in
                 ctx.callbacks.on_job_end(config=sweep_cfgs[i], job_return=ret)
                 returns[i] = ret
             configure_log(config.hydra.hydra_logging, config.hydra.verbose)
+    remove_unused_sweep_dir(sweep_dir)  # every job wrote elsewhere (-m resume=D/0,D/1)
     return returns

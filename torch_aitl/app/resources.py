@@ -52,7 +52,8 @@ def estimate_memory(cfg, world=None) -> int | None:
     ``(S, A + 2d + 4)`` three times, the expert pool's discounted counts ``(K M, d)`` (``K``
     start states, ``M = teacher.demos_per_start``), for the agnostic and blackbox teachers their
     pre-drawn uniforms ``(T, H + 1)`` twice, for the curriculum teacher its pool's ``(s, a)``
-    codes ``(K M H)`` (int32) twice; once: three chunks of ``POOL_CHUNK_BYTES`` when a pool is
+    codes ``(K M H)`` (int32) twice, under the ``H``-step model (``learner.horizon``) its
+    time-indexed tables (:func:`_finite_horizon_per_run`, also once for the target); once: three chunks of ``POOL_CHUNK_BYTES`` when a pool is
     drawn, the kept LU factorisations of an MDP with cycles (``72 S^1.2`` bytes each, the fill
     of a 2D grid's, one per run up to ``linsolve.LU_CACHE_BYTES``), and 600 MiB (imports, the
     world). The factors are calibrated on peak RSS of gridworld runs (docs/own-mdp-cli.md).
@@ -87,7 +88,29 @@ def estimate_memory(cfg, world=None) -> int | None:
     once = _FIXED_TABULAR + (3 * POOL_CHUNK_BYTES if M > 0 else 0)
     if mdp.depth is None:  # cycles: the solver keeps one factorisation per run
         once += int(min(linsolve.LU_CACHE_BYTES, min(R, linsolve.LU_CACHE) * 72 * S ** 1.2))
-    return R * per_run + once
+    return R * (per_run + _finite_horizon_per_run(c, world)) + once + _finite_horizon_per_run(c, world)
+
+
+def _finite_horizon_per_run(c: Config, world) -> int:
+    """Bytes of a run's time-indexed tables under the ``H``-step model (``learner.horizon``):
+    its soft VI's log-policy and values and its state occupancies, ``(H, S, A + 2)``, six times
+    (the refresh's temporaries; calibrated on peak RSS of gridworld runs at H = 500 and 2000,
+    docs/own-mdp-cli.md); the expert's target holds one more set. 0 for the infinite model."""
+    from ..experiment import model_horizon
+
+    H = model_horizon(c, world)
+    if H is None:
+        return 0
+    mdp = world.mdp
+    return 8 * 6 * int(H) * mdp.num_states * (mdp.num_actions + 2)
+
+
+def _largest_key(c: Config, world) -> str:
+    """The config key that scales the estimate most: ``runs``, or the finite horizon's."""
+    if world is None or _finite_horizon_per_run(c, world) * c.runs < (estimate_memory(c, world) or 0) / 2:
+        return f"runs={c.runs} (x steps={c.steps})"
+    return (f"env.horizon={int(world.horizon)} with learner.horizon={c.learner.horizon} (x runs={c.runs}: "
+            f"(H, S, A) tables per run)")
 
 
 def check_memory(cfg, worlds: Sequence | None = None) -> None:
@@ -107,6 +130,8 @@ def check_memory(cfg, worlds: Sequence | None = None) -> None:
     if need > have:
         c = cfgs[0]
         jobs = f" in {len(cfgs)} batched jobs" if len(cfgs) > 1 else ""
-        raise ValueError(f"runs={c.runs} (x steps={c.steps}){jobs}: the run needs about {need / 2**30:.1f} GiB "
-                         f"(estimate), but this machine has {have / 2**30:.1f} GiB available; lower runs or steps, "
-                         "or split the runs over several jobs")
+        key = _largest_key(c, worlds[0])
+        lower = "lower env.horizon or runs, or learner.horizon=infinite" if key.startswith("env.horizon") else \
+            "lower runs or steps, or split the runs over several jobs"
+        raise ValueError(f"{key}{jobs}: the run needs about {need / 2**30:.1f} GiB "
+                         f"(estimate), but this machine has {have / 2**30:.1f} GiB available; {lower}")

@@ -16,11 +16,12 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
+from pathlib import Path
 
 from omegaconf import OmegaConf
 
 __all__ = ["LOCK_FILE", "RunDirLocked", "RunLock", "lock_run_dir", "register_resolvers", "write_job_config",
-           "previous_outputs", "claim_run_dir", "hold_output_dir"]
+           "previous_outputs", "claim_run_dir", "hold_output_dir", "cannot_write", "remove_unused_sweep_dir"]
 
 LOCK_FILE = ".lock"
 
@@ -39,6 +40,12 @@ class RunLock:
         if self._fd >= 0:
             os.close(self._fd)  # closing the descriptor drops the flock
             self._fd = -1
+
+
+def cannot_write(err: OSError) -> str:
+    """One line for an output that could not be written (a full disk, a read-only directory)."""
+    where = err.filename or "the outputs"
+    return f"cannot write {where}: {err.strerror or err}"
 
 
 def lock_run_dir(run_dir: str) -> RunLock:
@@ -103,6 +110,9 @@ def hold_output_dir(out_dir: str, cfg, hydra_cfg, *, overwrite: bool, what: str)
     except RunDirLocked as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(3)
+    except OSError as err:
+        print(f"error: {cannot_write(err)}", file=sys.stderr)
+        sys.exit(2)
     try:
         claim_run_dir(out_dir, overwrite=overwrite, what=what, resume_hint=False)
     except ValueError:
@@ -134,3 +144,16 @@ def register_resolvers() -> None:
     """Register ``aitl_pid`` and ``aitl_run_dir`` with OmegaConf (idempotent)."""
     OmegaConf.register_new_resolver("aitl_pid", lambda: os.getpid(), use_cache=True, replace=True)
     OmegaConf.register_new_resolver("aitl_run_dir", _run_dir, replace=True)
+
+
+def remove_unused_sweep_dir(sweep_dir: Path) -> None:
+    """Remove ``sweep_dir`` if it holds nothing but Hydra's ``multirun.yaml``, and then its parents
+    below the working directory that are left empty (``multirun/<date>/``)."""
+    if not sweep_dir.is_dir() or {p.name for p in sweep_dir.iterdir()} - {"multirun.yaml"}:
+        return
+    (sweep_dir / "multirun.yaml").unlink(missing_ok=True)
+    sweep_dir.rmdir()
+    cwd, d = Path.cwd().resolve(), sweep_dir.resolve().parent
+    while d != cwd and cwd in d.parents and not any(d.iterdir()):
+        d.rmdir()
+        d = d.parent

@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 
 from ..scot import run_config
+from .cli import hydra_command, register_help
 from .config import register
 from .rundir import hold_output_dir, register_resolvers
 
@@ -29,6 +30,7 @@ def main() -> None:
 
     register()
     register_resolvers()
+    register_help()
 
     @hydra.main(version_base="1.3", config_path="pkg://torch_aitl.conf", config_name="scot")
     def app(cfg) -> dict:
@@ -47,7 +49,7 @@ def main() -> None:
         print(f"written: {out_dir}/summary.json, table.md")
         return summary
 
-    app()
+    hydra_command(app)
 
 
 if __name__ == "__main__":
