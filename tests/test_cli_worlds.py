@@ -174,6 +174,38 @@ def test_train_gym_cliff_walking(tmp_path):
     assert (tmp_path / "summary.json").exists()
 
 
+def _toy_text_teaches(env_id: str, tmp_path: Path) -> tuple[float, float, float]:
+    """The README's ``python train.py env=gym env.id=<id> runs=4 steps=100``, for the assistive and
+    the agnostic teacher (one batched sweep): the mean ||lambda - lambda*|| at t = 0 and each
+    teacher's at t = 100."""
+    sweep = tmp_path / "sweep"
+    res = run(["-m", "env=gym", f"env.id={env_id}", "runs=4", "steps=100", "teacher=assistive,agnostic",
+               f"hydra.sweep.dir={sweep}", "logging.figures=false", *QUIET], tmp_path)
+    assert res.returncode == 0, res.stderr
+    final = [json.loads((sweep / str(j) / "summary.json").read_text()) for j in (0, 1)]
+    assert [f["teacher"] for f in final] == ["assistive", "agnostic"]
+    def mean_at(j: int, step: str) -> float:
+        rows = [float(r["lambda_dist"]) for r in read_rows(sweep / str(j) / "metrics.csv") if r["step"] == step]
+        return sum(rows) / len(rows)
+
+    return mean_at(0, "0"), mean_at(0, "100"), mean_at(1, "100")
+
+
+def test_the_readmes_frozen_lake_line_teaches_assistive_ahead_of_agnostic(tmp_path):
+    """With the default step size (learner.eta=auto) the learner improves and the assistive teacher
+    stays ahead; at the old fixed eta 0.5 it got worse (6.3 -> 18.1, docs/own-mdp-cli.md)."""
+    pytest.importorskip("gymnasium")
+    start, assistive, agnostic = _toy_text_teaches("FrozenLake-v1", tmp_path)
+    assert assistive < agnostic < start
+
+
+@pytest.mark.slow  # about 90 s on 2 cores (the README says ~100 s per teacher run alone)
+def test_the_readmes_taxi_line_teaches_assistive_ahead_of_agnostic(tmp_path):
+    pytest.importorskip("gymnasium")
+    start, assistive, agnostic = _toy_text_teaches("Taxi-v4", tmp_path)
+    assert assistive < agnostic < start
+
+
 def test_gym_without_gymnasium_exits_2_with_the_install_line(tmp_path):
     # Run train.py with gymnasium made unimportable (as when the extra is not installed).
     code = ("import runpy, sys; sys.modules['gymnasium'] = None; "
