@@ -52,7 +52,7 @@ TIE_TOL = 1e-9  # relative tolerance of optimal-action ties, value_iteration's
 ITERS = 20  # outer steps of fit_birl (an MDP solve each)
 INNER = 100  # its steps on the fixed-policy surrogate per outer step
 RESTARTS = 8  # its starting points
-CANDIDATES = 128  # the random directions they are the most likely of
+CANDIDATES = 512  # the random directions they are the most likely of (128 missed the MAP on 1 of the 20 SCOT paper grids)
 STEP = 0.3  # the first surrogate step, relative to the radius (the last is 1/30 of it)
 
 
