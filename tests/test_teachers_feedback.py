@@ -234,3 +234,31 @@ def test_on_a_world_with_cycles_the_default_step_is_kept_stable_by_the_likelihoo
         cold_row = cold.step()
         assert torch.equal(cold_row["task"], row["task"])
         torch.testing.assert_close(cold_row["lambda_hat_dist"], row["lambda_hat_dist"], rtol=1e-8, atol=0)
+
+
+def test_a_stale_kept_factorisation_cannot_cycle_the_estimates_solve(tmp_path):
+    """A 6 x 6 gridworld at gamma 0.99: the teacher's estimate jumps between steps, and a chord step
+    with the factorisation kept from an earlier estimate raised the residual, the Newton step that
+    followed undid it, and so round (period 3) until the solver gave up at step 25 of the run. A
+    chord step that raises a run's residual is now taken back for an exact Newton step, and the
+    kept-factorisation solve ends where a solve from scratch does."""
+    import numpy as np
+
+    from torch_aitl.envs.gridworld import make_gridworld
+    from torch_aitl.mdp_io import save_mdp
+    from torch_aitl.planning import soft_value_iteration
+
+    w = make_gridworld(6, gamma=0.99, seed=0)
+    path = tmp_path / "g6.npz"
+    save_mdp(path, w.mdp)
+    with np.load(path) as f:
+        arrays = dict(f)
+    np.savez(path, **arrays, true_weights=np.linspace(-1, 1, w.mdp.num_features))
+    exp = build_experiment({"env": {"name": "npz", "path": str(path)}, "runs": 4, "steps": 30,
+                            "teacher": {"name": "assistive", "feedback": "rollouts"}})
+    exp.run()
+    assert exp.t == 30
+    lam = exp.teacher.lam_hat
+    kept = exp.teacher._solve(lam)  # the kept factorisations' solve at the final estimate
+    cold = soft_value_iteration(exp.world.mdp, lam @ exp.world.mdp.features_masked.T, tol=1e-12)
+    torch.testing.assert_close(kept.V, cold.V, rtol=0, atol=1e-9 * float(cold.V.abs().max()))

@@ -362,6 +362,11 @@ def _soft_policy_iteration(
 MAX_KEPT_STEPS = 100
 
 
+def _policy_where(mask: Tensor, a, b):
+    """The policy function giving ``a()``'s rows where ``mask (B,)`` and ``b()``'s elsewhere."""
+    return lambda: torch.where(mask[:, None, None], a(), b())
+
+
 def _kept_newton(mdp: TabularMDP, r_sa: Tensor, init: Tensor, factors, tol: float, on_nonconvergence: str
                  ) -> tuple[Tensor, int, int]:
     """Newton's method on ``B(V) = V`` from ``init (..., S)`` whose linear solves use ``factors``
@@ -371,11 +376,13 @@ def _kept_newton(mdp: TabularMDP, r_sa: Tensor, init: Tensor, factors, tol: floa
     Each step is ``V += K^{-1} F(V)`` with the run's kept factorisation ``K`` of
     ``I - gamma P_pi'`` for some earlier policy ``pi'`` (a chord step: one backup and one pair of
     triangular solves). While ``pi'`` is close to the current policy that contracts like
-    ``|pi - pi'|``; a run whose residual rose, or whose rate predicts more than
-    :data:`~torch_aitl.linsolve.CHORD_STEPS` further steps (:func:`~torch_aitl.linsolve.refactor_pays`),
-    is factorised afresh at its current policy (``factors`` are updated in place), so its next
-    step is an exact Newton step: far from the fixed point every step refactorises (soft policy
-    iteration, convergent from anywhere), near it the kept factorisation carries on. No
+    ``|pi - pi'|``; a run whose rate predicts more than :data:`~torch_aitl.linsolve.CHORD_STEPS`
+    further steps (:func:`~torch_aitl.linsolve.refactor_pays`) is factorised afresh at its current
+    policy (``factors`` are updated in place), so its next step is an exact Newton step, and a
+    chord step that raised a run's residual is taken back and replaced by the exact Newton step
+    from where it started (a stale factorisation could otherwise undo a Newton step's progress,
+    in a cycle): far from the fixed point every step refactorises (soft policy iteration,
+    convergent from anywhere), near it the kept factorisation carries on. No
     value-iteration sweeps: the start is close. A run that has converged takes no more steps.
 
     A run stops once its residual ``max |B(V) - V| / max(1, max |V|)`` is below ``tol * 1e-2``, or
@@ -388,19 +395,33 @@ def _kept_newton(mdp: TabularMDP, r_sa: Tensor, init: Tensor, factors, tol: floa
     V = backup.to_state_major(init).clone()  # (S, B)
     B = V.shape[1]
     prev = torch.full((B,), float("inf"), dtype=V.dtype, device=V.device)
+    chord = torch.zeros(B, dtype=torch.bool, device=V.device)  # the run's last step used an older factorisation
     made = 0
+    last = None  # (V, F, policy) where the last step started
     for backups in range(1, MAX_KEPT_STEPS + 1):
         policy, BV = backup(V)
         F = BV - V
         res = F.abs().amax(0) / V.abs().amax(0).clamp_min(1.0)
-        active = (res > 1e-2 * tol) & ((res > tol) | (res <= 0.5 * prev))
+        # A chord step that raised the residual is taken back: the run makes an exact Newton step from
+        # where it was instead (else a stale factorisation can undo a Newton step's progress, round
+        # and round). Soft policy iteration's own steps are kept: it converges from anywhere.
+        back = chord & (res > prev)
+        pol = policy
+        if bool(back.any()):
+            b = torch.nonzero(back).squeeze(-1)
+            V, F = V.clone(), F.clone()
+            V[:, b], F[:, b], res = last[0][:, b], last[1][:, b], torch.where(back, prev, res)
+            pol = _policy_where(back, last[2], policy)
+        active = (res > 1e-2 * tol) & ((res > tol) | (res <= 0.5 * prev) | back)
         if not bool(active.any()):
             return backup.from_state_major(V), backups, made
-        slow = active & refactor_pays(res, prev, 1e-2 * tol)
+        slow = active & (back | refactor_pays(res, torch.where(back, torch.inf, prev), 1e-2 * tol))
         if bool(slow.any()):
             idx = torch.nonzero(slow).squeeze(-1)
-            factors.refactor(idx, policy()[idx])
+            factors.refactor(idx, pol()[idx])
             made += idx.numel()
+        chord = active & ~slow
+        last = (V, F, pol)
         idx = torch.nonzero(active).squeeze(-1)
         V = V.clone()
         V[:, idx] += factors.solve(idx, F.T[idx].unsqueeze(-1)).squeeze(-1).T
