@@ -38,7 +38,7 @@ from .planning import soft_value_iteration
 __all__ = [
     "Learner", "SequentialMCEIRL", "NeuralMCEIRL", "PolicyStats", "policy_stats", "project_ball", "learning_rate",
     "check_rate", "SCHEDULES", "OPTIMIZERS", "FIT_OPTIMIZERS", "INIT_METHODS", "batch_mce_irl", "batch_mce_irl_lbfgs",
-    "batch_mce_irl_newton", "batch_mce_irl_damped",
+    "batch_mce_irl_newton", "batch_mce_irl_damped", "projected_ascent",
     "mce_log_likelihood", "dual_objective", "batch_fit", "lbfgs_fit", "adam_step", "pretrain", "expert_samples",
     "pretrain_linear", "pretrain_neural", "batch_groups", "refresh_together", "LBFGS_OPTIONS", "LinearWarmStart",
     "extrapolate_values", "BATCH_METHODS", "FitDiverged", "FiniteHorizonMCEIRL", "finite_horizon_stats",
@@ -311,16 +311,54 @@ def batch_mce_irl(
     lam = torch.zeros(mu_demo.shape[:-2] + (d,), dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0.clone()
     target = (w[:, None] * mu_demo).sum(-2)
     solve = LinearWarmStart(mdp) if horizon is None else None  # each step's soft VI starts from the previous one's
-    iters = 500 if iters is None else iters
-    for it in range(iters):
-        _check_params(lam, it, "batch_mce_irl")
+
+    def gradient(lam: Tensor) -> tuple[Tensor, None]:
         mu = solve(lam).mu if solve is not None else _horizon_mu(mdp, lam, horizon)[1]
-        grad = target - (w[:, None] * mu[..., starts, :]).sum(-2)
-        lam = project_ball(lam + lr * grad, radius)
+        return target - (w[:, None] * mu[..., starts, :]).sum(-2), None
+
+    lam, _ = projected_ascent(lam, gradient, lr=lr, iters=500 if iters is None else iters, radius=radius, tol=tol,
+                              check="batch_mce_irl")
+    return lam
+
+
+def projected_ascent(lam: Tensor, gradient: Callable[[Tensor], tuple[Tensor, Tensor | None]], *, lr: float,
+                     iters: int, radius: float, tol: float = 0.0, scale: Tensor | None = None,
+                     check: str | None = None) -> tuple[Tensor, Tensor | None]:
+    """Projected gradient ascent on a causal log-likelihood, batched over runs: the loop of
+    :func:`batch_mce_irl`'s ``"gradient"`` method and of the limited-feedback teacher's estimate
+    (:meth:`~torch_aitl.teachers.LimitedFeedbackTeacher.fit`).
+
+    Each of ``iters`` steps is ``lam <- Proj_Omega[lam + lr * scale * g]`` with
+    ``(g, like) = gradient(lam)``: ``g (R, d)`` the gradient and ``like (R,)`` the likelihood, or
+    ``None``. With a per-run ``scale (R,)`` and a likelihood, a step that lowered a run's likelihood
+    by more than ``1e-9`` relative is taken back and that run's ``scale`` halved for good (a guard
+    against a step too long for the curvature); without, it is plain gradient ascent. Stops early
+    once every run's ``||g|| < tol`` (``tol > 0``); ``check``: the fit's name, to raise
+    :class:`FitDiverged` when the parameters diverge.
+
+    Returns:
+        ``(lam, scale)``.
+    """
+    kept = None  # with a guard: (lam, gradient, likelihood) of the last point kept
+    for it in range(iters):
+        if check is not None:
+            _check_params(lam, it, check)
+        grad, like = gradient(lam)
+        if scale is not None and like is not None:
+            if kept is not None:
+                worse = like < kept[2] - 1e-9 * (1 + kept[2].abs())
+                if bool(worse.any()):
+                    scale = torch.where(worse, 0.5 * scale, scale)
+                    lam = torch.where(worse[:, None], kept[0], lam)
+                    grad = torch.where(worse[:, None], kept[1], grad)
+                    like = torch.where(worse, kept[2], like)
+            kept = (lam, grad, like)
+        lam = project_ball(lam + (lr * grad if scale is None else (lr * scale)[:, None] * grad), radius)
         if tol > 0 and bool((grad.norm(dim=-1) < tol).all()):
             break
-    _check_params(lam, iters, "batch_mce_irl")
-    return lam
+    if check is not None:
+        _check_params(lam, iters, check)
+    return lam, scale
 
 
 class Learner(ABC):

@@ -41,7 +41,7 @@ from .config import (
     AssistiveConfig, BlackboxConfig, CurriculumConfig, SyntheticConfig, TeacherConfig,
 )
 from .evaluation import occupancy_from, start_occupancies
-from .learners import Learner, LinearWarmStart, learning_rate, project_ball
+from .learners import Learner, LinearWarmStart, learning_rate, project_ball, projected_ascent
 from .mdp import TabularMDP, Tensor
 from .planning import value_iteration
 from .targets import Target
@@ -687,21 +687,14 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
         step is taken back, and on MDPs of bounded depth, this is plain gradient ascent.
         """
         c, p = self.c / self.Z[:, None], self.h / self.Z[:, None]
-        kept = None  # with soft values: (lam, gradient, likelihood) of the last point kept
-        for _ in range(iters):
+
+        def gradient(lam: Tensor) -> tuple[Tensor, Tensor | None]:
             st = self._solve(lam)
             grad = c - torch.einsum("rs,rsd->rd", p, st.mu)  # (R, d)
-            if st.V is not None:
-                like = (lam * c).sum(-1) - (p * st.V).sum(-1)  # (R,)
-                if kept is not None:
-                    worse = like < kept[2] - 1e-9 * (1 + kept[2].abs())
-                    if bool(worse.any()):
-                        self.fit_scale = torch.where(worse, 0.5 * self.fit_scale, self.fit_scale)
-                        lam = torch.where(worse[:, None], kept[0], lam)
-                        grad = torch.where(worse[:, None], kept[1], grad)
-                        like = torch.where(worse, kept[2], like)
-                kept = (lam, grad, like)
-            lam = project_ball(lam + (self.fit_lr * self.fit_scale)[:, None] * grad, radius)
+            return grad, None if st.V is None else (lam * c).sum(-1) - (p * st.V).sum(-1)  # likelihood (R,)
+
+        lam, self.fit_scale = projected_ascent(lam, gradient, lr=self.fit_lr, iters=iters, radius=radius,
+                                               scale=self.fit_scale)
         return lam
 
     def choose(self, learner, t):
