@@ -69,7 +69,7 @@ W = torch.tensor([1.0, -0.5, 0.3], dtype=torch.float64)
 # ------------------------------------------------------------------------ optimality condition
 
 
-@pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
+@pytest.mark.parametrize("optimizer", ["lbfgs", "adam", "sgd"])
 def test_state_reward_matches_the_demonstrations_feature_counts(optimizer):
     # The MCE optimality condition, checked independently of the fit's own bookkeeping:
     # mu^pi from the demonstrations' start distribution (exact policy evaluation) equals the

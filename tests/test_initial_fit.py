@@ -100,12 +100,14 @@ def test_batched_runs_equal_each_run_fitted_alone_and_stay_identifiable(car):
     torch.testing.assert_close((batched - lam0) @ P, batched - lam0, rtol=0, atol=1e-9)
 
 
-def test_pretrain_default_is_newton_and_agrees_with_the_lbfgs_method(car):
+def test_pretrain_default_is_newton_and_agrees_with_the_lbfgs_and_damped_methods(car):
     world, tgt = car
     starts = world.task_starts([0, 1, 2, 3]).reshape(-1)
     new = pretrain_linear(world.mdp, tgt, starts, runs=2)
     old = pretrain_linear(world.mdp, tgt, starts, runs=2, method="lbfgs")
     assert (new - old).norm() <= 1e-8 * old.norm()  # L-BFGS's own stopping error (tol 1e-9 on |g|)
+    damped = pretrain_linear(world.mdp, tgt, starts, runs=2, method="damped")  # learner.init.method=damped
+    assert (new - damped).norm() <= 1e-8 * new.norm()
 
 
 @pytest.mark.parametrize("tasks", [[0], [0, 1, 2, 3]])

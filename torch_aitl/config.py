@@ -36,7 +36,7 @@ __all__ = [
     "LinearRewardConfig", "NeuralRewardConfig", "FitConfig", "ExpertConfig", "MetricsConfig", "LoggingConfig",
     "ENVS", "TEACHERS", "REWARDS", "SCHEDULES", "FEEDBACKS", "CURRICULUM_VARIANTS", "CURRICULUM_AGGREGATES",
     "CURRICULUM_EXPERTS",
-    "EXPERTS", "OPTIMIZERS", "FIT_OPTIMIZERS", "INIT_METHODS",
+    "EXPERTS", "OPTIMIZERS", "FIT_OPTIMIZERS", "BATCH_METHODS",
     "DTYPES", "TEACHER_PRESETS", "ScotConfig", "load_config", "load_scot_config", "validate", "register_env",
     "group_defaults", "build_section", "load_group", "check_device",
 ]
@@ -47,9 +47,12 @@ CURRICULUM_VARIANTS = ("cur", "learner")
 CURRICULUM_AGGREGATES = ("demo", "start")
 CURRICULUM_EXPERTS = ("target", "optimal")
 EXPERTS = ("soft", "optimal")
-INIT_METHODS = ("newton", "lbfgs", "gradient")
-OPTIMIZERS = ("sgd", "adam")
+#: The optimisers of batch MCE-IRL of a linear reward (torch_aitl.learners.batch_mce_irl; learner.init.method).
+BATCH_METHODS = ("gradient", "newton", "lbfgs", "damped")
+#: The torch.optim optimisers of a reward module's fit (reward.fit.optimizer; the fit command's fit.optimizer).
 FIT_OPTIMIZERS = ("lbfgs", "adam", "sgd")
+#: The neural learner's teaching step (reward.optimizer): Algorithm 2's step, or Adam's.
+OPTIMIZERS = ("sgd", "adam")
 LEARNER_HORIZONS = ("auto", "finite", "infinite")
 SCOT_LEARNERS = ("mce_irl", "birl")
 
@@ -214,8 +217,9 @@ class NonlinearCarEnvConfig(CarEnvConfig):
 class InitConfig:
     """Pre-training on ``init_tasks`` (batch MCE-IRL, paper eq. 1 and 3)."""
 
-    method: str = opt("newton", one_of(INIT_METHODS),
-                      "newton | lbfgs: fit to convergence; gradient: `iters` projected gradient steps of size `lr`")
+    method: str = opt("newton", one_of(BATCH_METHODS),
+                      "newton | lbfgs | damped (damped Newton): fit to convergence; gradient: `iters` projected "
+                      "gradient steps of size `lr`")
     lr: float = opt(0.5, number(0, lo_open=True, what="a positive finite step size"), "step size of `gradient`")
     iters: int = opt(300, integer(0), "steps of `gradient`")
     demos_per_task: int = opt(0, integer(0, what="0: exact"),

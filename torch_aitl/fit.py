@@ -48,7 +48,7 @@ import torch
 from torch import nn
 
 from .checks import boolean, integer, number, one_of, opt, optional, string
-from .config import NeuralRewardConfig
+from .config import FIT_OPTIMIZERS, NeuralRewardConfig
 from .demonstrations import Demonstrations
 from .evaluation import finite_horizon_occupancy, occupancy_from
 from .learners import LBFGS_OPTIONS
@@ -56,9 +56,8 @@ from .likelihood import causal_log_likelihood
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration
 
-__all__ = ["OPTIMIZERS", "STOPS", "ADVICE", "DIVERGED", "HISTORY_COLUMNS", "FitOptions", "FitResult", "check_demonstrations", "demo_occupancy", "fit_reward"]
+__all__ = ["STOPS", "ADVICE", "DIVERGED", "HISTORY_COLUMNS", "FitOptions", "FitResult", "check_demonstrations", "demo_occupancy", "fit_reward"]
 
-OPTIMIZERS = ("lbfgs", "adam")
 #: Why a fit stopped (:attr:`FitResult.stopped`).
 STOPS = ("converged", "diverged", "max_iter", "line_search", "callback")
 #: What to try when a fit stops unconverged (the warning, ``summary.json``).
@@ -79,12 +78,13 @@ class FitOptions:
     state_action: bool = opt(False, boolean, "fit r(s, a) (linear rewards only)")
     features: str | None = opt(None, optional(string), "an (S, A, d) .npy of state-action features for "
                                "state_action=true; null: one-hot (s, a), a free table")
-    optimizer: str = opt("lbfgs", one_of(OPTIMIZERS), "lbfgs (strong-Wolfe line search, to convergence) | adam")
+    optimizer: str = opt("lbfgs", one_of(FIT_OPTIMIZERS),
+                         "lbfgs (strong-Wolfe line search, to convergence) | adam | sgd (steps of size lr)")
     l2: float = opt(0.0, number(0, what="a finite number >= 0"), "weight of (l2 / 2) ||theta||^2")
     tol: float = opt(1e-7, number(0, lo_open=True, what="a positive finite tolerance"),
                      "stop when ||dJ/dtheta||_2 <= tol (= ||mu^D - mu^pi|| for a linear reward, l2 = 0)")
     max_iter: int = opt(500, integer(1), "optimiser iterations at most")
-    lr: float = opt(0.05, number(0, lo_open=True, what="a positive finite step size"), "Adam's step size")
+    lr: float = opt(0.05, number(0, lo_open=True, what="a positive finite step size"), "the step size of adam and sgd")
     horizon: int | str | None = opt(None, _horizon_option,
                                     "null: the world's own finite horizon if it has one (seals), else infinite; "
                                     "H: the H-step model; finite: the world's horizon (env.horizon); infinite")
@@ -307,7 +307,8 @@ def fit_reward(
         state_action: fit a state-action reward ``r(s, a)`` (linear only).
         features: ``(S, A, d)`` state-action features for ``state_action=True`` (default: one-hot
             ``(s, a)``, ``d = S A``).
-        optimizer: ``"lbfgs"`` (strong-Wolfe line search, to convergence) or ``"adam"`` (step ``lr``).
+        optimizer: one of :data:`~torch_aitl.config.FIT_OPTIMIZERS`: ``"lbfgs"`` (strong-Wolfe line
+            search, to convergence), ``"adam"`` or ``"sgd"`` (steps of size ``lr``).
         l2: weight of the regulariser ``(l2 / 2) ||theta||^2`` (>= 0).
         tol: stop when ``||dJ/dtheta||_2 <= tol``. For a linear reward with ``l2 = 0`` this
             gradient is ``mu^D - mu^pi``: at convergence the fitted policy's feature expectations
@@ -315,7 +316,7 @@ def fit_reward(
             the objective's changes are round-off and the line search stalls (``converged`` is
             then False).
         max_iter: optimiser iterations at most.
-        lr: Adam's step size (L-BFGS takes unit steps scaled by its line search).
+        lr: the step size of Adam and SGD (L-BFGS takes unit steps scaled by its line search).
         seed: initialisation of a reward network (a linear reward starts at 0).
         callback: called with each :attr:`FitResult.history` row; returning ``True`` stops the fit.
         horizon: ``None`` (default) for the infinite-horizon model, or ``H`` for the finite-horizon
@@ -338,15 +339,15 @@ def fit_reward(
     """
     if not isinstance(mdp, TabularMDP):
         raise TypeError(f"mdp: expected a TabularMDP, got {type(mdp).__name__}")
-    if optimizer not in OPTIMIZERS:
-        raise ValueError(f"optimizer: unknown {optimizer!r}; expected one of {OPTIMIZERS}")
+    if optimizer not in FIT_OPTIMIZERS:
+        raise ValueError(f"optimizer: unknown {optimizer!r}; expected one of {FIT_OPTIMIZERS}")
     if not (isinstance(l2, (int, float)) and math.isfinite(l2) and l2 >= 0):
         raise ValueError(f"l2: expected a finite number >= 0, got {l2!r}")
     if not tol > 0:
         raise ValueError(f"tol: expected > 0, got {tol!r}")
     if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
         raise ValueError(f"max_iter: expected a positive integer, got {max_iter!r}")
-    if optimizer == "adam" and not lr > 0:
+    if optimizer != "lbfgs" and not lr > 0:
         raise ValueError(f"lr: expected a positive step size, got {lr!r}")
     check_demonstrations(mdp, demos)
     if horizon is not None:
@@ -403,7 +404,7 @@ def fit_reward(
         opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=1, tolerance_grad=0.0, tolerance_change=0.0,
                                 **LBFGS_OPTIONS)
     else:
-        opt = torch.optim.Adam([theta], lr=lr)
+        opt = (torch.optim.Adam if optimizer == "adam" else torch.optim.SGD)([theta], lr=lr)
     iterations = 0
     restarted = False
     why = f"the budget max_iter={int(max_iter)} ran out"

@@ -25,7 +25,7 @@ from typing import Callable
 
 import torch
 
-from .config import FIT_OPTIMIZERS, INIT_METHODS, OPTIMIZERS, SCHEDULES
+from .config import BATCH_METHODS, FIT_OPTIMIZERS, OPTIMIZERS, SCHEDULES
 from .demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
 from .evaluation import (
     choose_method, feature_expectations, occupancy_from, policy_reward, policy_value, solve_forward, solver_plan,
@@ -37,7 +37,7 @@ from .planning import soft_value_iteration
 
 __all__ = [
     "Learner", "SequentialMCEIRL", "NeuralMCEIRL", "PolicyStats", "policy_stats", "project_ball", "learning_rate",
-    "check_rate", "SCHEDULES", "OPTIMIZERS", "FIT_OPTIMIZERS", "INIT_METHODS", "batch_mce_irl", "batch_mce_irl_lbfgs",
+    "check_rate", "SCHEDULES", "OPTIMIZERS", "FIT_OPTIMIZERS", "batch_mce_irl", "batch_mce_irl_lbfgs",
     "batch_mce_irl_newton", "batch_mce_irl_damped", "projected_ascent",
     "mce_log_likelihood", "dual_objective", "batch_fit", "lbfgs_fit", "adam_step", "pretrain", "expert_samples",
     "pretrain_linear", "pretrain_neural", "batch_groups", "refresh_together", "LBFGS_OPTIONS", "LinearWarmStart",
@@ -45,7 +45,6 @@ __all__ = [
 ]
 
 #: The batch MCE-IRL optimisers, one list for every caller (:func:`batch_mce_irl`'s ``method``).
-BATCH_METHODS = ("gradient", "newton", "lbfgs", "damped")
 #: Parameter norm past which a batch fit is taken to diverge (its optimum lies at infinity).
 DIVERGED_NORM = 1e6
 
@@ -1183,16 +1182,16 @@ def pretrain_linear(mdp: TabularMDP, target, starts: Tensor, *, runs: int, metho
                     streams=None, model_horizon: int | None = None) -> Tensor:
     """``lambda_1 (R, d)``: batch MCE-IRL from 0 on ``starts (K,)`` (every lane of the initial tasks).
 
-    ``method="newton"`` (:func:`batch_mce_irl_newton`) or ``"lbfgs"`` (:func:`batch_mce_irl_lbfgs`,
-    ``torch.optim``) fits to convergence (the learner fully has those skills; the two agree to
-    their tolerances), then projects onto Omega; ``"gradient"`` runs ``iters`` projected gradient steps of size ``lr`` (a partial fit).
+    ``method="newton"`` (:func:`batch_mce_irl_newton`), ``"lbfgs"`` (:func:`batch_mce_irl_lbfgs`,
+    ``torch.optim``) or ``"damped"`` (:func:`batch_mce_irl_damped`) fits to convergence (the learner
+    fully has those skills; they agree to their tolerances), then projects onto Omega; ``"gradient"`` runs ``iters`` projected gradient steps of size ``lr`` (a partial fit).
     What it fits: the expert's exact feature expectations ``target.mu_expert`` there, or
     ``demos_per_task`` sampled demonstrations per start state (see :func:`pretrain`), each
     ``horizon`` steps long. ``model_horizon=H`` fits the ``H``-step model (:class:`FiniteHorizonMCEIRL`'s;
     the expert's policy is then time-indexed).
     """
-    if method not in INIT_METHODS:
-        raise ValueError(f"learner.init.method: unknown {method!r}; expected one of {INIT_METHODS}")
+    if method not in BATCH_METHODS:
+        raise ValueError(f"learner.init.method: unknown {method!r}; expected one of {BATCH_METHODS}")
     if not len(starts):
         return torch.zeros(runs, mdp.num_features, dtype=mdp.dtype, device=mdp.device)
 
