@@ -193,3 +193,20 @@ def test_fit_command_with_irl_birl_on_one_step_demonstrations(tmp_path):
         weights = torch.as_tensor(f["weights"])
     torch.testing.assert_close(weights, fit_birl(world.mdp, pair_counts(world.mdp, demos)))
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["options"]["irl"] == "birl"
+
+
+def test_the_default_search_finds_a_map_on_the_scot_paper_grid_that_128_directions_missed():
+    """Seed 12 of ``aitl-scot experiment=scot_paper``: from the 8 most likely of 128 random
+    directions the search kept an iterate less likely than the true reward; from the default 512
+    it finds one at least as likely (docs/teachers.md)."""
+    from torch_aitl.envs.random_grid import make_random_grid
+    from torch_aitl.scot import scot
+
+    world = make_random_grid(seed=12)
+    mdp, w = world.mdp, world.true_weights
+    res = scot(mdp, w, horizon=1, starts="all")
+    C = pair_counts(mdp, res.pool[res.picks], unique=True)
+    lam = fit_birl(mdp, C)
+    ll_fit = log_likelihood_and_gradient(mdp, lam, C)[0]
+    ll_true = log_likelihood_and_gradient(mdp, w / w.norm(), C)[0]
+    assert ll_fit >= ll_true - 1e-9

@@ -18,9 +18,8 @@ from __future__ import annotations
 import os
 import sys
 from dataclasses import fields, is_dataclass
-from typing import Any, Callable
-
 from pathlib import Path
+from typing import Any, Callable
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
@@ -125,20 +124,18 @@ def _schemas() -> dict[str, type]:
 
 
 def _docs(schema: Any, prefix: str, out: dict[str, str]) -> None:
+    """``out[dotted key] =`` the description of every field of the dataclass instance ``schema``."""
     for f in fields(schema):
         key = f"{prefix}{f.name}"
         if "doc" in f.metadata:
             out[key] = f.metadata["doc"]
-        default = getattr(schema, f.name, None) if not isinstance(schema, type) else None
-        if is_dataclass(default):
-            _docs(default, key + ".", out)
+        if is_dataclass(getattr(schema, f.name)):
+            _docs(getattr(schema, f.name), key + ".", out)
 
 
 def _descriptions(command: str, cfg: dict) -> dict[str, str]:
     """``dotted key -> description`` for ``command``'s config ``cfg`` with its chosen group options."""
-    from ..config import GROUPS
-
-    from ..config import Config
+    from ..config import GROUPS, Config
 
     out: dict[str, str] = {}
     _docs(Config(), "", out)  # keys a world implies in every command (init_tasks, learner.radius)

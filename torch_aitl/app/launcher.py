@@ -102,7 +102,7 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: 
 
     from ..config import ConfigError, validate
     from .resources import check_memory
-    from .runner import SetupInterrupted, Signals, run, run_many
+    from .runner import Signals, run, run_many
 
     locks = []
     with Signals() as signals:  # set-up: a signal stops at once (the loop's own: run_many)
@@ -149,8 +149,6 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: 
                                          overrides=[s.overrides for s in specs], started=started, shared=worlds)
             except (ConfigError, ValueError) as err:
                 _fail(2, f"error: {err}")
-            except (SetupInterrupted, KeyboardInterrupt) as err:
-                _setup_interrupted(specs, getattr(err, "signum", signal.SIGINT))
             except OSError as err:  # a full disk, a read-only directory: the file and the reason
                 from .checkpoints import CHECKPOINT
 
@@ -172,8 +170,9 @@ def run_jobs(specs: Sequence[JobSpec], *, started: float | None = None, worlds: 
             if interrupted:
                 sys.exit(128 + interrupted[0]["signal_number"])
             return summaries
-        except SetupInterrupted as err:  # while checking, locking or claiming the directories
-            _setup_interrupted(specs, err.signum)
+        except KeyboardInterrupt as err:  # a signal during the set-up (SetupInterrupted) or a plain Ctrl-C
+            signals.phase = "finish"  # a further signal does not interrupt the clean-up
+            _setup_interrupted(specs, getattr(err, "signum", signal.SIGINT))
         finally:
             for lock in locks:
                 lock.release()

@@ -45,8 +45,9 @@ class Interrupted(Exception):
     """Raised inside the run loop by SIGINT/SIGTERM so that logs and a checkpoint get written."""
 
 
-class SetupInterrupted(Exception):
-    """SIGINT/SIGTERM during a run's set-up, before its first checkpoint (``signum``: which)."""
+class SetupInterrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM during a run's set-up, before its first checkpoint (``signum``: which); an
+    interrupt, so that no ``except Exception`` on the way takes it for a failure."""
 
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
@@ -186,7 +187,7 @@ def _run_many(cfgs, typed, out_dirs, states, started, shared: dict, drawer: Figu
         else:
             exps = [build_experiment(c, shared=shared, progress=setup) for c in typed]
         setup("logs")
-        jobs = [Job(raw, c, d, e, None if states is None else st, started)
+        jobs = [Job(raw, c, d, e, st, started)
                 for raw, c, d, e, st in zip(cfgs, typed, out_dirs, exps, states or [None] * len(cfgs))]
 
     bar = None
