@@ -677,3 +677,104 @@ def test_read_metrics_of_a_file_this_process_wrote_equals_parsing_it(tmp_path):
         f.seek(0)
         f.write(data.replace(b"0.25", b"0.75"))
     assert records.read_metrics(path)["agnostic"]["a"].tolist() == [[0.5, 0.75]]
+
+
+# ---------------------------------------------------------------------------- the figures
+
+
+def test_the_figures_start_with_the_last_checkpoint_and_hold_every_row(tmp_path, monkeypatch):
+    """The drawer gets the figures before the last checkpoint is written (they draw meanwhile),
+    with the last step's rows in them; the run's summary comes after they are drawn."""
+    from torch_aitl.app.figures import FigureDrawer
+
+    seen = []
+    submit = FigureDrawer.submit
+
+    def recording(self, requests):
+        ckpt = tmp_path / "checkpoint.pt"
+        seen.append(([r["kind"] for r in requests], requests[0]["tables"]["agnostic"]["lambda_dist"].shape,
+                     load_checkpoint(str(ckpt))["step"] if ckpt.exists() else None))
+        wait = submit(self, requests)
+
+        def waiting():
+            assert not (tmp_path / "summary.json").exists()
+            return wait()
+
+        return waiting
+
+    monkeypatch.setattr(FigureDrawer, "submit", recording)
+    overrides = ["steps=12", "teacher=agnostic", "logging.flush_seconds=3600", *FAST]  # checkpoints at steps 0 and 12
+    summary = run(_compose(overrides), str(tmp_path))
+    assert seen == [(["convergence", "curriculum"], (13, 2), 0)]  # steps 0-12 of 2 runs; the last checkpoint: step 0's
+    assert summary["finished"] and load_checkpoint(str(tmp_path / "checkpoint.pt"))["step"] == 12
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0, "scalars": 0})
+    acc.Reload()
+    for kind in ("convergence", "curriculum"):
+        (event,) = acc.Images(f"figures/{kind}")
+        assert event.step == 12 and event.encoded_image_string[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(acc.Scalars("metrics/lambda_dist")) == 13
+
+
+def _requests(tmp_path, log_dir=None):
+    import numpy as np
+
+    gen = np.random.default_rng(0)
+    table = {c: gen.random((6, 3)) + 0.01 for c in ("lambda_dist", "mu_dist_T4", "mu_gap_grass")}
+    requests = [{"kind": "convergence", "tables": {"assistive": table}, "mu_tasks": (4,), "features": ("grass",),
+                 "path": str(tmp_path / "convergence.png"), "dpi": 40},
+                {"kind": "curriculum", "task_tables": {"assistive": gen.integers(0, 8, (6, 3))}, "num_tasks": 8,
+                 "path": str(tmp_path / "curriculum.png"), "dpi": 40}]
+    if log_dir is not None:
+        for r in requests:
+            r["tensorboard"] = {"log_dir": str(log_dir), "tag": f"figures/{r['kind']}", "step": 5}
+    return requests
+
+
+def test_the_drawers_worker_writes_the_pngs_and_tensorboard_images_that_drawing_here_writes(tmp_path):
+    import io
+
+    import numpy as np
+    from PIL import Image
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from torch_aitl.app.figures import FigureDrawer
+
+    def drawn(where, worker):
+        where.mkdir()
+        drawer = FigureDrawer(2, worker=worker)
+        try:
+            sizes = drawer.submit(_requests(where, where / "tb"))()
+        finally:
+            drawer.close()
+        acc = EventAccumulator(str(where / "tb"), size_guidance={"images": 0})
+        acc.Reload()
+        out = {}
+        for (kind, size) in zip(("convergence", "curriculum"), sizes):
+            png = (where / f"{kind}.png").read_bytes()
+            (event,) = acc.Images(f"figures/{kind}")
+            assert (event.width, event.height) == size and event.step == 5
+            logged = np.asarray(Image.open(io.BytesIO(event.encoded_image_string)).convert("RGBA"))
+            assert np.array_equal(logged, np.asarray(Image.open(io.BytesIO(png)).convert("RGBA")))  # the same pixels
+            out[kind] = png
+        return out
+
+    assert drawn(tmp_path / "worker", True) == drawn(tmp_path / "here", False)
+
+
+def test_a_drawer_whose_worker_died_draws_in_this_process(tmp_path):
+    from torch_aitl.app.figures import FigureDrawer
+
+    drawer = FigureDrawer(2)
+    try:
+        if drawer._pool is None:
+            pytest.skip("no worker process on this platform")
+        pid = drawer._pool.submit(os.getpid).result()
+        assert pid != os.getpid()
+        os.kill(pid, signal.SIGKILL)
+        time.sleep(0.2)
+        sizes = drawer.submit(_requests(tmp_path))()
+    finally:
+        drawer.close()
+    assert all(w > 0 and h > 0 for w, h in sizes) and (tmp_path / "curriculum.png").stat().st_size > 0

@@ -14,13 +14,14 @@ import math
 import os
 import signal
 import time
-from typing import Any
+from typing import Any, Callable
 
 from omegaconf import DictConfig, OmegaConf
 
 from ..config import Config
 from ..experiment import Experiment
 from .checkpoints import CHECKPOINT, save_checkpoint, verify_metrics
+from .figures import FigureDrawer
 from .records import MetricsLog, TensorBoardLog, tensorboard_last_step
 
 __all__ = ["Job", "hparams", "figure_requests"]
@@ -41,10 +42,13 @@ class Job:
     """One experiment of a (batched) run and its logs: ``metrics.csv``, TensorBoard, checkpoints."""
 
     def __init__(self, cfg: DictConfig, c: Config, out_dir: str, exp: Experiment, state: dict | None,
-                 started: float) -> None:
+                 started: float, drawer: FigureDrawer | None = None) -> None:
         """``cfg``: the config as composed (its YAML is saved with every checkpoint and shown in
-        TensorBoard); ``c``: the same, typed (every setting is read from it)."""
+        TensorBoard); ``c``: the same, typed (every setting is read from it); ``drawer``: draws the
+        figures (``logging.figures``; ``None`` draws them in this process)."""
         self.c, self.out_dir, self.exp, self.started = c, out_dir, exp, started
+        self.drawer = drawer
+        self.drawing: Callable[[], list] | None = None  # once the figures are started: waits for them
         os.makedirs(out_dir, exist_ok=True)
         self.cfg_yaml = OmegaConf.to_yaml(cfg)
         self.flush_every = max(1, c.logging.flush_every)
@@ -91,15 +95,19 @@ class Job:
         ``logging.flush_every`` steps): a fast run writes a block a second, not every 10 steps."""
         return time.perf_counter() - self.flushed_at >= self.flush_seconds
 
-    def checkpoint(self, *, durable: bool) -> None:
+    def checkpoint(self, *, durable: bool, last: bool = False) -> None:
         """Write the buffered rows, sync the logs, then record them in a checkpoint.
 
         Periodic checkpoints skip fsync: they carry the rows themselves, so a resume rewrites a
-        metrics.csv that lost its tail. The last one (end or signal) is made durable.
+        metrics.csv that lost its tail. The last one (end or signal) is made durable. ``last``: the
+        finished run's last checkpoint; its figures start drawing (in the drawer's worker) as soon
+        as the rows are in, while TensorBoard and the checkpoint are written.
         """
         exp, log, tb = self.exp, self.log, self.tb
         block = log.write_pending()
         log.sync(durable=durable)
+        if last and self.figures:
+            self.start_figures()
         if tb is not None:
             if block is not None:
                 tb.write_block(exp.columns, *block)
@@ -125,6 +133,16 @@ class Job:
         return {"interrupted": True, "signal": name, "signal_number": int(signum), "step": exp.t,
                 "steps": exp.steps, "out_dir": self.out_dir}
 
+    def start_figures(self) -> None:
+        """Start drawing the figures of the finished run (once); :meth:`finish` waits for them."""
+        if self.drawing is None:
+            requests = figure_requests(self.out_dir, self.exp, self.log)
+            if self.tb is not None:  # the drawer logs each figure's pixels as a TensorBoard image
+                for r in requests:
+                    r["tensorboard"] = {"log_dir": self.tb.log_dir, "tag": f"figures/{r['kind']}", "step": self.exp.t}
+            drawer = self.drawer if self.drawer is not None else FigureDrawer(worker=False)
+            self.drawing = drawer.submit(requests)
+
     def outcome(self) -> None:
         """The output policy's quality (:meth:`Experiment.summary`), for :meth:`finish`."""
         exp = self.exp
@@ -132,17 +150,14 @@ class Job:
                                         "finished": True}
         self.summary.update(exp.summary())
 
-    def finish(self, loop_seconds: float, figures: tuple[list, list] | None = None) -> dict[str, Any]:
-        """TensorBoard's figures (``(requests, sizes)``, already drawn) and config, and ``summary.json``."""
+    def finish(self, loop_seconds: float) -> dict[str, Any]:
+        """The figures (waited for) with their images in TensorBoard, TensorBoard's config, and ``summary.json``."""
         exp = self.exp
         summary = self.summary
         self.log.close()
-        if figures is not None:
-            requests, sizes = figures
-            if self.tb is not None:
-                for r, (width, height) in zip(requests, sizes):
-                    with open(r["path"], "rb") as f:  # TensorBoard gets the bytes of the file
-                        self.tb.add_png(f"figures/{r['kind']}", f.read(), width, height, exp.t)
+        if self.figures:
+            self.start_figures()  # started with the last checkpoint, unless that was an earlier process's
+            self.drawing()  # the PNG files and their TensorBoard images are written
         summary.update({
             "wall_seconds": self.wall0 + time.perf_counter() - self.started,
             "loop_seconds": self.loop0 + loop_seconds,

@@ -16,7 +16,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import NullLocator
 
-__all__ = ["convergence_figure", "curriculum_figure", "png_bytes", "draw"]
+__all__ = ["convergence_figure", "curriculum_figure", "png_bytes", "render", "draw"]
 
 Table = Mapping[str, np.ndarray]
 
@@ -109,8 +109,8 @@ def png_bytes(fig: Figure, *, dpi: int = 110) -> tuple[bytes, tuple[int, int]]:
     return buf.getvalue(), (width, height)
 
 
-def draw(request: Mapping[str, Any]) -> tuple[int, int]:
-    """Draw one figure of a request and write its PNG to ``request["path"]``; returns ``(width, height)``.
+def render(request: Mapping[str, Any]) -> tuple[bytes, np.ndarray]:
+    """Draw one figure of a request: its PNG and its ``(height, width, 4)`` uint8 RGBA pixels.
 
     ``request["kind"]``: ``"convergence"`` (keys ``tables``, ``mu_tasks``, ``features``) or
     ``"curriculum"`` (keys ``task_tables``, ``num_tasks``); ``dpi`` optional.
@@ -121,7 +121,14 @@ def draw(request: Mapping[str, Any]) -> tuple[int, int]:
         fig = curriculum_figure(request["task_tables"], num_tasks=request["num_tasks"])
     else:
         raise ValueError(f"figure kind: expected 'convergence' or 'curriculum', got {request['kind']!r}")
-    png, size = png_bytes(fig, dpi=int(request.get("dpi", 110)))
+    png, _ = png_bytes(fig, dpi=int(request.get("dpi", 110)))
+    return png, np.asarray(fig.canvas.buffer_rgba())  # the canvas savefig just drew
+
+
+def draw(request: Mapping[str, Any]) -> tuple[int, int]:
+    """Draw one figure of a request (:func:`render`) and write its PNG to ``request["path"]``;
+    returns ``(width, height)``."""
+    png, pixels = render(request)
     with open(request["path"], "wb") as f:
         f.write(png)
-    return size
+    return pixels.shape[1], pixels.shape[0]

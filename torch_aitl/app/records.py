@@ -376,12 +376,8 @@ class TensorBoardLog:
         hp = {k: v for k, v in hparams.items() if v is not None}
         self.writer.add_hparams(hp, metrics, run_name=".")  # "." : this directory, not a new run
 
-    def add_png(self, tag: str, png: bytes, width: int, height: int, step: int) -> None:
-        """Log a PNG file's bytes (the figure as written: no second render)."""
-        from PIL import Image
-
-        with Image.open(io.BytesIO(png)) as im:
-            pixels = np.asarray(im.convert("RGBA"))  # (height, width, 4) uint8, as drawn
+    def add_image(self, tag: str, pixels: np.ndarray, step: int) -> None:
+        """Log an image: ``pixels (height, width, 3 or 4)`` uint8 (a figure's canvas, as drawn)."""
         self.writer.add_image(tag, pixels, step, dataformats="HWC")
 
     def flush(self) -> None:

@@ -34,7 +34,7 @@ from ..config import load_config
 from ..experiment import build_experiment, build_world, run_batched
 from .checkpoints import RESUME_OVERRIDABLE, override_key, resume_state
 from .figures import FigureDrawer
-from .job import Job, figure_requests
+from .job import Job
 from .resources import check_memory
 from .setup_progress import SetupProgress, teaching_estimate
 
@@ -187,7 +187,7 @@ def _run_many(cfgs, typed, out_dirs, states, started, shared: dict, drawer: Figu
         else:
             exps = [build_experiment(c, shared=shared, progress=setup) for c in typed]
         setup("logs")
-        jobs = [Job(raw, c, d, e, st, started)
+        jobs = [Job(raw, c, d, e, st, started, drawer)
                 for raw, c, d, e, st in zip(cfgs, typed, out_dirs, exps, states or [None] * len(cfgs))]
 
     bar = None
@@ -207,7 +207,7 @@ def _run_many(cfgs, typed, out_dirs, states, started, shared: dict, drawer: Figu
             # Checkpoints are written only here, between steps, where learner, teacher and logs agree.
             stop = signals.stop is not None
             if stop or t == exp.steps or (t % job.flush_every == 0 and job.due()):
-                job.checkpoint(durable=stop or t == exp.steps)
+                job.checkpoint(durable=stop or t == exp.steps, last=t == exp.steps and not stop)
             # The loop reports the experiments of a step in order: after the last one every job
             # stands at step t, the only place where all of them can stop together.
             if i != max(j for j, e in enumerate(exps) if e.steps >= t):
@@ -239,7 +239,7 @@ def _run_many(cfgs, typed, out_dirs, states, started, shared: dict, drawer: Figu
             run_batched(exps, [on_step_of(i) for i in range(len(exps))])
         else:  # the last checkpoint was the final step; only the summary and figures were missing
             for job in jobs:
-                job.checkpoint(durable=True)
+                job.checkpoint(durable=True, last=True)
     except Interrupted:
         pass
     finally:
@@ -252,11 +252,7 @@ def _run_many(cfgs, typed, out_dirs, states, started, shared: dict, drawer: Figu
     summaries = []
     for job in jobs:
         job.outcome()
-        figures = None
-        if job.figures:
-            requests = figure_requests(job.out_dir, job.exp, job.log)
-            figures = requests, drawer.draw(requests)
-        summaries.append(job.finish(loop_seconds, figures))
+        summaries.append(job.finish(loop_seconds))
     return summaries
 
 
