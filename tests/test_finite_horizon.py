@@ -348,7 +348,7 @@ def test_fit_reward_finite_horizon_matches_the_demonstrations_occupancy(state_ac
     demos = sample_trajectories(mdp, expert, torch.arange(5).repeat(40), horizon=H, time_indexed=True,
                                 generator=torch.Generator().manual_seed(0))
     res = fit_reward(mdp, demos, horizon=H, state_action=state_action, l2=0.1 if state_action else 0.0,
-                     tol=1e-6 if state_action else 1e-9)
+                     tol=1e-6 if state_action else 1e-8)  # 1e-8: the 2-norm of the counts' gap, near round-off
     assert res.converged and res.policy.shape == (H, 5, 2)
     if not state_action:  # MCE optimality: the fitted H-step counts are the demonstrations'
         assert torch.allclose(res.mu_fit, res.mu_demo, atol=1e-8)

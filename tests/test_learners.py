@@ -348,3 +348,77 @@ def test_a_resumed_learner_with_kept_factorisations_continues_bit_for_bit(tmp_pa
     assert torch.equal(resumed.lam, full.lam)
     for k in ("policy", "mu", "value", "V"):
         assert torch.equal(getattr(resumed.stats, k), getattr(full.stats, k)), k
+
+
+# ------------------------------------------------------------------------------ the one loop
+
+
+def _likelihood_problem(seed=0):
+    from conftest import random_mdp
+
+    mdp = random_mdp(S=8, A=3, d=4, gamma=0.9, seed=seed)
+    lam_true = torch.tensor([1.0, -0.5, 0.3, 0.8], dtype=mdp.dtype)
+    starts = torch.arange(8)
+    mu = feature_expectations(mdp, soft_value_iteration(mdp, mdp.features @ lam_true).policy)[starts]
+    w = torch.full((8,), 1 / 8, dtype=mdp.dtype)
+    return lambda lam: -mce_log_likelihood(mdp, lam, mu, starts, w), mdp
+
+
+def test_maximise_steps_lbfgs_one_iteration_at_a_time_as_one_long_call_would():
+    """Each iteration of the loop is one step() of torch.optim.LBFGS with its memory kept: after k
+    iterations the parameters are those of one call of k iterations, line searches included
+    (a step() of one iteration bounds its line search by max_eval: left at its default, 1, the
+    search would get a single trial and stall)."""
+    from torch_aitl.learners import LBFGS_OPTIONS, autograd_loss, maximise
+
+    def loss(x):  # Rosenbrock's valley: its line searches need several trials
+        return (1 - x[0]) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2
+
+    x0 = torch.tensor([-1.2, 1.0], dtype=torch.float64)
+    for k in (1, 3, 8, 20):
+        x = x0.clone().requires_grad_()
+        opt = torch.optim.LBFGS([x], lr=1.0, max_iter=k, max_eval=100 * k, tolerance_grad=0.0, tolerance_change=0.0,
+                                **LBFGS_OPTIONS)
+
+        def closure():
+            opt.zero_grad()
+            value = loss(x)
+            value.backward()
+            return value
+
+        opt.step(closure)
+        fit = maximise(autograd_loss(loss), x0, optimizer="lbfgs", max_iter=k, tol=1e-300)
+        assert fit.iterations == k and fit.stopped == "max_iter" and len(fit.history) == k + 1
+        torch.testing.assert_close(fit.params, x.detach(), atol=1e-12, rtol=0)
+    fit = maximise(autograd_loss(loss), x0, optimizer="lbfgs", tol=1e-8)
+    assert fit.converged and fit.stopped == "converged" and fit.iterations < 60
+    torch.testing.assert_close(fit.params, torch.ones(2, dtype=torch.float64), atol=1e-8, rtol=0)
+    likelihood, mdp = _likelihood_problem()
+    fit = maximise(autograd_loss(likelihood), torch.zeros(4, dtype=mdp.dtype), optimizer="lbfgs", tol=1e-8)
+    assert fit.converged and fit.iterations < 30
+
+
+def test_maximise_steps_runs_with_adam_and_sgd_as_separate_fits_and_stops_on_divergence():
+    from torch_aitl.learners import autograd_loss, maximise
+
+    losses = [_likelihood_problem(seed)[0] for seed in (0, 1, 2)]
+    x0 = torch.randn(3, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+
+    def together(theta):
+        value = sum(f(t) for f, t in zip(losses, theta))
+        return autograd_loss(lambda th: sum(f(t) for f, t in zip(losses, th)))(theta)[:2] + ({"loss": float(value)},)
+
+    for optimizer in ("adam", "sgd"):
+        both = maximise(together, x0, optimizer=optimizer, lr=0.05, max_iter=20)
+        alone = torch.stack([maximise(autograd_loss(f), x, optimizer=optimizer, lr=0.05, max_iter=20).params
+                             for f, x in zip(losses, x0)])
+        torch.testing.assert_close(both.params, alone, atol=1e-12, rtol=0)
+        assert [r["iteration"] for r in both.history] == list(range(21)) and "loss" in both.history[0]
+    # a likelihood without a finite maximiser: the parameters' norm passes the bound
+    unbounded = maximise(autograd_loss(lambda x: -(x * 1e3).sum()), torch.zeros(2), optimizer="sgd", lr=1e3,
+                         max_iter=100)
+    assert unbounded.stopped == "diverged" and not unbounded.converged and unbounded.iterations < 100
+    with pytest.raises(ValueError, match="one run at a time"):
+        maximise(autograd_loss(losses[0]), x0, optimizer="lbfgs")
+    with pytest.raises(ValueError, match="optimizer: unknown 'newton'"):
+        maximise(autograd_loss(losses[0]), x0[0], optimizer="newton")

@@ -16,7 +16,8 @@ feature-expectation gap ``mu^D - mu^{pi_w} - l2 w``, so at the optimum (``l2 = 0
 policy's feature expectations from the demonstrations' start states equal the demonstrations'
 empirical feature counts: the MCE optimality condition (with ``l2 > 0``: ``mu^D - mu^pi = l2 w``).
 The gradient is autograd through :func:`~torch_aitl.planning.soft_value_iteration`'s implicit
-backward (one adjoint solve per evaluation).
+backward (one adjoint solve per evaluation); the optimiser is batch MCE-IRL's own loop,
+:func:`torch_aitl.learners.maximise`.
 
 Rewards (``reward=``):
 
@@ -51,15 +52,13 @@ from .checks import boolean, integer, number, one_of, opt, optional, string
 from .config import FIT_OPTIMIZERS, NeuralRewardConfig
 from .demonstrations import Demonstrations
 from .evaluation import finite_horizon_occupancy, occupancy_from
-from .learners import LBFGS_OPTIONS
+from .learners import DIVERGED_NORM, STOPS, maximise
 from .likelihood import causal_log_likelihood
 from .mdp import TabularMDP, Tensor
 from .planning import soft_value_iteration
 
 __all__ = ["STOPS", "ADVICE", "DIVERGED", "HISTORY_COLUMNS", "FitOptions", "FitResult", "check_demonstrations", "demo_occupancy", "fit_reward"]
 
-#: Why a fit stopped (:attr:`FitResult.stopped`).
-STOPS = ("converged", "diverged", "max_iter", "line_search", "callback")
 #: What to try when a fit stops unconverged (the warning, ``summary.json``).
 ADVICE = "try l2 > 0 (fit.l2), more iterations (fit.max_iter) or a looser tol (fit.tol)"
 
@@ -93,7 +92,7 @@ class FitOptions:
 
 _MLP = {"_target_": "torch_aitl.rewards.MLPReward"}
 #: Parameter norm at which a fit is taken to diverge (the optimum lies at infinity) and stops.
-DIVERGED = 1e6
+DIVERGED = DIVERGED_NORM
 #: The columns of :attr:`FitResult.history`, in order.
 HISTORY_COLUMNS = ("iteration", "objective", "log_likelihood", "mu_gap", "grad_norm")
 
@@ -367,91 +366,37 @@ def fit_reward(
     p0 = _start_distribution(mdp, demos)
     mu_demo = param.contract(rho_demo)
 
-    def evaluate(theta: Tensor) -> tuple[Tensor, dict[str, float]]:
-        """Minus ``J`` at ``theta``, with ``theta.grad`` set, and the history row's numbers."""
+    def evaluate(theta: Tensor) -> tuple[Tensor, Tensor, dict[str, float]]:
+        """Minus ``J`` at ``theta``, its gradient, and the history row's numbers."""
+        theta = theta.requires_grad_()
         r = param(theta, mdp)
         r.retain_grad()
         sol = soft_value_iteration(mdp, r, state_action=param.state_action, horizon=horizon)
         V0 = sol.V if horizon is None else sol.V[0]
         objective = (r * rho_demo).sum() - V0 @ p0 - 0.5 * l2 * (theta * theta).sum()
-        loss = -objective
-        if theta.grad is not None:
-            theta.grad = None
-        loss.backward()
+        (-objective).backward()
         # d(-J)/dr = rho^pi - rho^D: the occupancy gap, seen through the features, is -(mu^D - mu^pi).
         gap = param.contract(r.grad)
         with torch.no_grad():
             ll = causal_log_likelihood(sol.log_policy, demos, mdp.gamma, horizon=horizon).mean()
         row = {"objective": float(objective.detach()), "log_likelihood": float(ll), "mu_gap": float(gap.norm()),
                "grad_norm": float(theta.grad.norm())}
-        return loss.detach(), row
+        return -objective.detach(), theta.grad, row
 
-    theta = param.theta0.clone().requires_grad_()
-    history: list[dict[str, float]] = []
-    converged = False
-    cache: dict[str, Any] = {}
-
-    def closure():
-        loss, row = evaluate(theta)
-        cache["theta"], cache["row"] = theta.detach().clone(), row
-        return loss
-
-    if optimizer == "lbfgs":
-        # The project's L-BFGS set-up (learners.LBFGS_OPTIONS), one iteration per step() (its
-        # curvature memory persists across calls), so every iteration gets a history row and our
-        # own tests decide convergence and divergence; learners.lbfgs_fit, which runs to
-        # convergence inside one step(), cannot report per iteration.
-        opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=1, tolerance_grad=0.0, tolerance_change=0.0,
-                                **LBFGS_OPTIONS)
-    else:
-        opt = (torch.optim.Adam if optimizer == "adam" else torch.optim.SGD)([theta], lr=lr)
-    iterations = 0
-    restarted = False
-    why = f"the budget max_iter={int(max_iter)} ran out"
-    stopped = "max_iter"
-    for it in range(int(max_iter) + 1):
-        if "theta" not in cache or not torch.equal(cache["theta"], theta.detach()):
-            closure()
-        row = {"iteration": it, **cache["row"]}
-        history.append(row)
-        stop = callback(row) if callback is not None else None
-        if row["grad_norm"] <= tol:
-            converged, stopped = True, "converged"
-            break
-        if stop is True or it == max_iter:
-            if it != max_iter:
-                why, stopped = "the callback stopped it", "callback"
-            break
-        before = theta.detach().clone()
-        if optimizer == "lbfgs":
-            opt.step(closure)
-        else:
-            opt.step()  # theta.grad is the current point's: the row above evaluated it
-        iterations += 1
-        size = float(theta.detach().norm())
-        if size > DIVERGED:
-            warnings.warn(
-                f"fit_reward: the parameters grow without bound (norm {size:.3g} after {iterations} iterations): no "
-                "reward of this form matches the demonstrations' counts exactly (sampled occupancies rarely are any "
-                "policy's, e.g. with one-hot features on a stochastic MDP); pass l2 > 0", RuntimeWarning, stacklevel=2)
-            why, stopped = None, "diverged"  # warned already
-            break
-        if torch.equal(before, theta.detach()):
-            # The line search found no better point: near the optimum the objective's changes drown
-            # in round-off. Restart L-BFGS's memory once from here, then give up.
-            if restarted or optimizer != "lbfgs":
-                why = "the line search found no better point (round-off near the optimum, or a flat objective)"
-                stopped = "line_search"
-                break
-            restarted = True
-            opt.state.clear()
-        else:
-            restarted = False
-
-    if not converged and why is not None:
+    fit = maximise(evaluate, param.theta0, optimizer=optimizer, lr=1.0 if optimizer == "lbfgs" else lr, tol=tol,
+                   max_iter=int(max_iter), callback=callback)
+    history, converged, iterations = fit.history, fit.converged, fit.iterations
+    if fit.stopped == "diverged":
         warnings.warn(
-            f"fit_reward: did not converge: {why} with the gradient norm at {history[-1]['grad_norm']:.3g} > tol={tol:g} "
-            f"after {iterations} iterations; {ADVICE}", RuntimeWarning, stacklevel=2)
+            f"fit_reward: the parameters grow without bound (norm {float(fit.params.norm()):.3g} after {iterations} "
+            "iterations): no reward of this form matches the demonstrations' counts exactly (sampled occupancies "
+            "rarely are any policy's, e.g. with one-hot features on a stochastic MDP); pass l2 > 0", RuntimeWarning,
+            stacklevel=2)
+    elif not converged:
+        warnings.warn(
+            f"fit_reward: did not converge: {fit.why} with the gradient norm at {history[-1]['grad_norm']:.3g} > "
+            f"tol={tol:g} after {iterations} iterations; {ADVICE}", RuntimeWarning, stacklevel=2)
+    theta = fit.params
     with torch.no_grad():
         theta_hat = theta.detach()
         r_hat = param(theta_hat, mdp).detach()
@@ -471,5 +416,5 @@ def fit_reward(
     return FitResult(
         params=theta_hat, weights=theta_hat if param.linear else None, reward=r_hat, policy=policy,
         state_action=param.state_action, mu_demo=mu_demo, mu_fit=mu_fit, history=history, converged=converged,
-        iterations=iterations, options=options, seconds=time.perf_counter() - start, stopped=stopped,
+        iterations=iterations, options=options, seconds=time.perf_counter() - start, stopped=fit.stopped,
     )

@@ -12,8 +12,11 @@
 Batch MCE-IRL (paper eq. 1 and 3), used to pre-train a learner's initial skills and to fit the
 teacher's target: :func:`batch_mce_irl`, :func:`batch_mce_irl_newton` (to convergence, batched
 over runs, the default) / :func:`batch_mce_irl_lbfgs` (linear) and
-:func:`batch_fit` (a reward module); :func:`pretrain` draws what both fit to. The L-BFGS set-up
-(:func:`lbfgs_fit`) and Adam (:func:`adam_step`) exist once, for both.
+:func:`batch_fit` (a reward module); :func:`pretrain` draws what both fit to. Two loops serve
+every caller: :func:`projected_ascent` (projected gradient steps, batched over runs) and
+:func:`maximise` (``torch.optim``'s L-BFGS, Adam or SGD, a row per iteration), which
+:func:`batch_mce_irl_lbfgs`, :func:`batch_fit` and :func:`torch_aitl.fit.fit_reward` call;
+Newton's method is :func:`batch_mce_irl_newton` / :func:`batch_mce_irl_damped`.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ __all__ = [
     "Learner", "SequentialMCEIRL", "NeuralMCEIRL", "PolicyStats", "policy_stats", "project_ball", "learning_rate",
     "check_rate", "SCHEDULES", "OPTIMIZERS", "FIT_OPTIMIZERS", "batch_mce_irl", "batch_mce_irl_lbfgs",
     "batch_mce_irl_newton", "batch_mce_irl_damped", "projected_ascent",
-    "mce_log_likelihood", "dual_objective", "batch_fit", "lbfgs_fit", "adam_step", "pretrain", "expert_samples",
+    "mce_log_likelihood", "dual_objective", "batch_fit", "maximise", "Maximised", "autograd_loss", "STOPS", "adam_step", "pretrain", "expert_samples",
     "pretrain_linear", "pretrain_neural", "batch_groups", "refresh_together", "LBFGS_OPTIONS", "LinearWarmStart",
     "extrapolate_values", "BATCH_METHODS", "FitDiverged", "FiniteHorizonMCEIRL", "finite_horizon_stats",
 ]
@@ -813,27 +816,118 @@ def mce_log_likelihood(mdp: TabularMDP, lam: Tensor, mu_demo: Tensor, starts: Te
     return (weights * ((mu_demo * lam).sum(-1) - V[starts])).sum()
 
 
-#: The one L-BFGS set-up of batch MCE-IRL (:func:`lbfgs_fit`, and :func:`torch_aitl.fit.fit_reward`,
-#: which steps it one iteration at a time to record each iteration).
+#: The one L-BFGS set-up of batch MCE-IRL (:func:`maximise`).
 LBFGS_OPTIONS = {"history_size": 20, "line_search_fn": "strong_wolfe"}
+_LINE_SEARCH_TRIALS = 25  # torch.optim.LBFGS's strong-Wolfe line search's own default (max_ls)
+#: Why :func:`maximise` stopped (:attr:`Maximised.stopped`, :attr:`torch_aitl.fit.FitResult.stopped`).
+STOPS = ("converged", "diverged", "max_iter", "line_search", "callback")
 
 
-def lbfgs_fit(x0: Tensor, loss: Callable[[Tensor], Tensor], *, lr: float = 1.0, max_iter: int = 500,
-              tol: float = 1e-9) -> Tensor:
-    """Minimise ``loss(x)`` from ``x0`` with L-BFGS (strong-Wolfe line search) to convergence: the
-    one L-BFGS set-up of batch MCE-IRL, linear and neural. Returns the minimiser (detached)."""
-    x = x0.detach().clone().requires_grad_()
-    opt = torch.optim.LBFGS([x], lr=lr, max_iter=max_iter, tolerance_grad=tol, tolerance_change=1e-15,
-                            **LBFGS_OPTIONS)
+@dataclass
+class Maximised:
+    """What :func:`maximise` returns."""
 
-    def closure():
-        opt.zero_grad()
+    params: Tensor  #: ``theta0``'s shape: the last iterate (detached)
+    history: list  #: one row per point evaluated along the way: ``{"iteration": k, **row}``
+    converged: bool  #: every run's gradient norm reached ``tol``
+    iterations: int  #: optimiser steps taken
+    stopped: str  #: one of :data:`STOPS`
+    why: str | None  #: unconverged (except ``"diverged"``): why, in words
+
+
+def maximise(evaluate: Callable[[Tensor], tuple[Tensor, Tensor, dict]], theta0: Tensor, *, optimizer: str,
+             lr: float = 1.0, tol: float = 1e-9, max_iter: int = 500,
+             callback: Callable[[dict], object] | None = None) -> Maximised:
+    """The one optimisation loop of batch MCE-IRL for a parametrised reward: minimises
+    ``evaluate``'s loss (minus the causal log-likelihood, summed over runs) with one of
+    :data:`FIT_OPTIMIZERS`, one iteration at a time.
+
+    * ``"lbfgs"``: ``torch.optim.LBFGS`` (:data:`LBFGS_OPTIONS`, step ``lr``) stepped one iteration
+      per call, its curvature memory kept between calls: the iterates of one long call, with a
+      row per iteration. Its line search couples whatever it is given: one run, ``theta0 (P,)``.
+    * ``"adam"``, ``"sgd"``: ``torch.optim`` steps of size ``lr`` on ``theta0 (P,)`` or ``(R, P)``
+      (element-wise, so ``R`` runs step as ``R`` separate fits would).
+
+    Stops once every run's gradient 2-norm is at most ``tol`` (``"converged"``), after
+    ``max_iter`` steps, when a run's parameters' norm passes :data:`DIVERGED_NORM` (``"diverged"``:
+    the optimum lies at infinity), when L-BFGS's line search finds no better point twice running
+    (``"line_search"``: round-off near the optimum; its memory is restarted once in between), or
+    when ``callback(row)`` returns ``True``. Each point is evaluated once (the optimiser's
+    re-evaluation of the current point is served from the last one).
+
+    Args:
+        evaluate: ``theta -> (loss (), grad (theta's shape), row)``: the loss, its gradient, and
+            the numbers of the history row at ``theta``.
+        theta0: ``(P,)`` or ``(R, P)`` initial parameters.
+    """
+    if optimizer not in FIT_OPTIMIZERS:
+        raise ValueError(f"optimizer: unknown {optimizer!r}; expected one of {FIT_OPTIMIZERS}")
+    if optimizer == "lbfgs" and theta0.dim() > 1 and theta0.shape[0] > 1:
+        raise ValueError(f"maximise: L-BFGS fits one run at a time; got theta0 of shape {tuple(theta0.shape)}")
+    theta = theta0.detach().clone().requires_grad_()
+    cache: dict = {}
+
+    def at_theta() -> Tensor:
+        x = theta.detach()
+        if "theta" not in cache or not torch.equal(cache["theta"], x):
+            loss, grad, row = evaluate(x.clone())
+            cache.update(theta=x.clone(), loss=loss.detach(), grad=grad.detach(), row=row)
+        theta.grad = cache["grad"].clone()
+        return cache["loss"]
+
+    if optimizer == "lbfgs":
+        # One iteration per step(), so that every iteration gets a row and this loop's own tests
+        # decide convergence and divergence (LBFGS's own tolerances are off). max_eval bounds the
+        # line search too (to max_eval minus the step's first evaluation): its default for one
+        # iteration, 1, would leave the line search a single trial step, so allow it the 25 trials
+        # it has by default.
+        opt = torch.optim.LBFGS([theta], lr=lr, max_iter=1, max_eval=1 + _LINE_SEARCH_TRIALS, tolerance_grad=0.0,
+                                tolerance_change=0.0, **LBFGS_OPTIONS)
+    else:
+        opt = (torch.optim.Adam if optimizer == "adam" else torch.optim.SGD)([theta], lr=lr)
+    history: list = []
+    iterations, restarted, converged = 0, False, False
+    why, stopped = f"the budget max_iter={int(max_iter)} ran out", "max_iter"
+    for it in range(int(max_iter) + 1):
+        at_theta()
+        row = {"iteration": it, **cache["row"]}
+        history.append(row)
+        stop = callback(row) if callback is not None else None
+        if bool((cache["grad"].norm(dim=-1) <= tol).all()):
+            converged, stopped, why = True, "converged", None
+            break
+        if stop is True or it == max_iter:
+            if it != max_iter:
+                why, stopped = "the callback stopped it", "callback"
+            break
+        before = theta.detach().clone()
+        opt.step(at_theta) if optimizer == "lbfgs" else opt.step()  # Adam, SGD: theta.grad is this point's
+        iterations += 1
+        if float(theta.detach().norm(dim=-1).max()) > DIVERGED_NORM:
+            why, stopped = None, "diverged"
+            break
+        if torch.equal(before, theta.detach()):
+            if restarted or optimizer != "lbfgs":
+                why = "the line search found no better point (round-off near the optimum, or a flat objective)"
+                stopped = "line_search"
+                break
+            restarted = True
+            opt.state.clear()
+        else:
+            restarted = False
+    return Maximised(theta.detach(), history, converged, iterations, stopped, why)
+
+
+def autograd_loss(loss: Callable[[Tensor], Tensor]) -> Callable[[Tensor], tuple[Tensor, Tensor, dict]]:
+    """A :func:`maximise` ``evaluate`` from a differentiable ``loss(theta)``: its gradient by autograd, no row."""
+
+    def evaluate(theta: Tensor) -> tuple[Tensor, Tensor, dict]:
+        x = theta.requires_grad_()
         value = loss(x)
-        value.backward()
-        return value
+        (grad,) = torch.autograd.grad(value, x)
+        return value.detach(), grad, {}
 
-    opt.step(closure)
-    return x.detach()
+    return evaluate
 
 
 def batch_mce_irl_lbfgs(
@@ -868,8 +962,9 @@ def batch_mce_irl_lbfgs(
     lam0 = torch.zeros(d, dtype=mdp.dtype, device=mdp.device) if lam0 is None else lam0
     warm: dict = {}  # the line search's evaluations are nearby: each soft VI starts from the last one's values
     _check_params(lam0, 0, "batch_mce_irl_lbfgs")
-    lam = lbfgs_fit(lam0, lambda lam: -mce_log_likelihood(mdp, lam, mu_demo, starts, w, warm=warm, horizon=horizon),
-                    max_iter=max_iter, tol=tol)
+    lam = maximise(autograd_loss(lambda lam: -mce_log_likelihood(mdp, lam, mu_demo, starts, w, warm=warm,
+                                                                horizon=horizon)),
+                   lam0, optimizer="lbfgs", max_iter=max_iter, tol=tol).params
     _check_params(lam, max_iter, "batch_mce_irl_lbfgs")
     return lam
 
@@ -1131,20 +1226,21 @@ def batch_fit(mdp: TabularMDP, reward_fn, theta0: Tensor, rho_target: Tensor, st
     target = rho_target.expand(theta.shape[0], -1)
     if optimizer == "lbfgs":
         # Set-up only, one fit per run: L-BFGS's line search couples whatever it is given.
-        theta = torch.stack([lbfgs_fit(th, lambda x, rho=rho: -dual_objective(mdp, reward_fn(x), rho, start),
-                                       lr=lr, max_iter=iters, tol=tol) for th, rho in zip(theta, target)])
+        theta = torch.stack([
+            maximise(autograd_loss(lambda x, rho=rho: -dual_objective(mdp, reward_fn(x), rho, start)), th,
+                     optimizer="lbfgs", lr=lr, max_iter=iters, tol=tol).params
+            for th, rho in zip(theta, target)])
         return theta[0] if single else theta
-    m, v = torch.zeros_like(theta), torch.zeros_like(theta)
-    for k in range(1, iters + 1):
-        policy = soft_value_iteration(mdp, reward_fn(theta).detach()).policy.detach()
-        rho_pi = occupancy_from(mdp, policy, start.expand_as(target))
-        g = reward_fn.vjp(theta, rho_pi - target)  # minus the log-likelihood's gradient
-        if tol > 0 and bool((g.norm(dim=-1) < tol).all()):
-            break
-        if optimizer == "sgd":
-            theta = theta - lr * g
-        else:
-            theta, m, v = adam_step(theta, g, m, v, k, lr)
+
+    def closed_form(theta: Tensor) -> tuple[Tensor, Tensor, dict]:
+        """Minus the log-likelihood and its gradient ``J^T (rho^pi - rho_target)``, for all runs at once."""
+        r = reward_fn(theta).detach()
+        sol = soft_value_iteration(mdp, r)
+        rho_pi = occupancy_from(mdp, sol.policy.detach(), start.expand_as(target))
+        loss = -((r * target).sum(-1) - (sol.V.detach() * start).sum(-1)).sum()  # start: (S,) or one per run
+        return loss, reward_fn.vjp(theta, rho_pi - target), {}
+
+    theta = maximise(closed_form, theta, optimizer=optimizer, lr=lr, max_iter=iters, tol=tol).params
     return theta[0] if single else theta
 
 
