@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from torch_aitl.demonstrations import Demonstrations, discounted_feature_counts, sample_trajectories
+from torch_aitl.demonstrations import discounted_feature_counts, sample_trajectories
 from torch_aitl.evaluation import feature_expectations, finite_horizon_occupancy, occupancy_from, policy_value
 from torch_aitl.likelihood import causal_log_likelihood, expected_causal_log_likelihood
 from torch_aitl.mdp import TabularMDP

@@ -564,7 +564,7 @@ class CurriculumTeacher(Teacher):
         if isinstance(demos_per_start, bool) or not isinstance(demos_per_start, int) or demos_per_start < 1:
             raise ValueError(f"teacher.demos_per_start: expected an integer >= 1, got {demos_per_start!r}")
         self.variant, self.aggregate = variant, aggregate
-        mdp, K, R, A = ctx.mdp, ctx.start_states, self.runs, ctx.mdp.num_actions
+        mdp, K, R = ctx.mdp, ctx.start_states, self.runs
         (self._sa, lengths), self.mu_pool, self.rho_pool = self._expert_pool(demos_per_start, trajectories=True)
         self._mask = torch.arange(ctx.horizon, device=lengths.device) < lengths.unsqueeze(-1)  # (R, P, H)
         # The expert does not change: its log-likelihood of every candidate, once.
@@ -717,7 +717,7 @@ class LimitedFeedbackTeacher(AssistiveTeacher):
             est = (self.num / self.den.clamp_min(torch.finfo(self.den.dtype).tiny)).clamp(self.eta0 / 100, 100 * self.eta0)
             self.eta_hat = torch.where(self.den > 0, est, self.eta_hat)
         self.lam_hat = lam
-        mdp, K = self.ctx.mdp, self.ctx.start_states
+        K = self.ctx.start_states
         mu_pi = self._solve(lam).mu[:, K]  # (R, K, d): the teacher's pi_hat
         eta = self.eta_hat * learning_rate(learner.schedule, 1.0, t)
         gap = lam - self.ctx.target.params_star

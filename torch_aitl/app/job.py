@@ -152,7 +152,6 @@ class Job:
 
     def finish(self, loop_seconds: float) -> dict[str, Any]:
         """The figures (waited for) with their images in TensorBoard, TensorBoard's config, and ``summary.json``."""
-        exp = self.exp
         summary = self.summary
         self.log.close()
         if self.figures:
