@@ -4,8 +4,10 @@ Each command runs as a fresh process in a scratch directory (so Hydra's outputs 
 the table gives the median wall time over the repeats, with ``python -c "import torch"`` as the
 floor that no run can go below. ``--baseline DIR`` also times the same commands with another
 source tree (e.g. ``git worktree add /tmp/main main``, or ``git archive main | tar -x -C DIR``):
-the two trees alternate, repeat by repeat, so that both see the same load, and the table gives
-both medians. The CPU column is the median of user + system seconds of the command and the
+each repeat times every command once (and each tree in turn), so that the floor, the runs and
+both trees see the same load, and the table gives both medians; with the floor among the
+commands, each run's time above ``import torch`` is also given as the median of the differences
+within a repeat. The CPU column is the median of user + system seconds of the command and the
 processes it waited for (the figure worker among them): less sensitive to a busy machine than
 the wall time, but a sum over processes, not a duration.
 Timings on a shared machine are noisy: compare numbers taken in the same invocation only; the
@@ -72,24 +74,33 @@ def main(argv: list[str] | None = None) -> None:
               "baseline CPU s | this tree CPU s | repeats |\n|---|---|---|---|---|---|---|---|")
     else:
         print("| command | median s | min s | max s | CPU s | repeats |\n|---|---|---|---|---|---|")
-    for name, cmd in COMMANDS.items():
-        if args.only and not any(s in name for s in args.only):
-            continue
-        floor = name.endswith("(floor)")
-        times: dict[str, list[float]] = {label: [] for label, _ in trees}
-        cpus: dict[str, list[float]] = {label: [] for label, _ in trees}
-        for _ in range(args.repeats):  # alternate the trees: both see the same load
-            for label, root in (trees[:1] if floor else trees):
-                times[label] += time_command(cmd, root=root, cpu=cpus[label])
-        t, tc = times["this tree"], cpus["this tree"]
+    chosen = {name: cmd for name, cmd in COMMANDS.items() if not args.only or any(s in name for s in args.only)}
+    times = {(name, label): [] for name in chosen for label, _ in trees}
+    cpus = {(name, label): [] for name in chosen for label, _ in trees}
+    # Round-robin: each repeat times every command (and tree) once, so that the floor, the runs and
+    # both trees see the same load, and "above the floor" is a difference within one repeat.
+    for _ in range(args.repeats):
+        for name, cmd in chosen.items():
+            for label, root in (trees[:1] if name.endswith("(floor)") else trees):
+                times[name, label] += time_command(cmd, root=root, cpu=cpus[name, label])
+    floor = next((n for n in chosen if n.startswith("import torch (floor)")), None)
+    for name in chosen:
+        t, tc = times[name, "this tree"], cpus[name, "this tree"]
         if args.baseline:
-            b, bc = (times["baseline"], cpus["baseline"]) if times["baseline"] else (t, tc)
+            b, bc = (times[name, "baseline"], cpus[name, "baseline"]) if times[name, "baseline"] else (t, tc)
             print(f"| `{name}` | {statistics.median(b):.2f} | {statistics.median(t):.2f} | {min(b):.2f}-{max(b):.2f} | "
                   f"{min(t):.2f}-{max(t):.2f} | {statistics.median(bc):.2f} | {statistics.median(tc):.2f} | {len(t)} |",
                   flush=True)
         else:
             print(f"| `{name}` | {statistics.median(t):.2f} | {min(t):.2f} | {max(t):.2f} | {statistics.median(tc):.2f} | "
                   f"{len(t)} |", flush=True)
+    if floor is not None:
+        f = times[floor, "this tree"]
+        for name in chosen:
+            for label, _ in ([] if name.endswith("(floor)") else trees):
+                above = [x - y for x, y in zip(times[name, label], f)]
+                print(f"{label}: `{name}` is {statistics.median(above):.2f} s above `import torch` (median of the "
+                      f"{len(above)} differences within a repeat; min {min(above):.2f}, max {max(above):.2f})")
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

@@ -31,7 +31,7 @@ def _start_worker() -> None:
 
 
 def _warm_up() -> None:
-    importlib.import_module("torch_aitl.app.plots")
+    importlib.import_module("torch_aitl.app.plots").warm_up()
     importlib.import_module("torch.utils.tensorboard")
 
 

@@ -14,9 +14,11 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.font_manager import FontProperties
+from matplotlib.mathtext import MathTextParser
 from matplotlib.ticker import NullLocator
 
-__all__ = ["convergence_figure", "curriculum_figure", "png_bytes", "render", "draw"]
+__all__ = ["convergence_figure", "curriculum_figure", "png_bytes", "render", "draw", "warm_up"]
 
 Table = Mapping[str, np.ndarray]
 
@@ -107,6 +109,13 @@ def png_bytes(fig: Figure, *, dpi: int = 110) -> tuple[bytes, tuple[int, int]]:
     fig.savefig(buf, format="png", dpi=dpi)
     height, width = np.asarray(fig.canvas.buffer_rgba()).shape[:2]  # the canvas savefig just drew
     return buf.getvalue(), (width, height)
+
+
+def warm_up() -> None:
+    """Load what the first figure would otherwise load as it draws: the default font and
+    matplotlib's mathtext grammar, built on the first formula laid out (0.2 s here; each
+    formula after it takes milliseconds). Every figure has formulas: titles and log-axis labels."""
+    MathTextParser("agg").parse(r"$\mathdefault{10^{-2}}$", 110, FontProperties())
 
 
 def render(request: Mapping[str, Any]) -> tuple[bytes, np.ndarray]:
