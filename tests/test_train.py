@@ -189,3 +189,18 @@ def test_draw_writes_pngs_of_the_size_it_reports_and_refuses_an_unknown_kind(tmp
         assert struct.unpack(">II", head[16:24]) == (width, height)  # the IHDR chunk: what TensorBoard is told
     with pytest.raises(ValueError, match="figure kind"):
         draw({"kind": "histogram", "path": str(tmp_path / "x.png")})
+
+
+def test_figure_titles_sit_where_matplotlibs_automatic_placement_puts_them(tmp_path):
+    """The titles are placed at y=1.0 (which skips the automatic placement's layout pass): the
+    figures are byte for byte those with the placement left automatic."""
+    from torch_aitl.app.plots import convergence_figure, curriculum_figure, png_bytes
+
+    conv, curr = _figure_requests(tmp_path)
+    for make in (lambda: convergence_figure(conv["tables"], mu_tasks=conv["mu_tasks"], features=conv["features"]),
+                 lambda: curriculum_figure(curr["task_tables"], num_tasks=curr["num_tasks"])):
+        fixed, automatic = make(), make()
+        for ax in automatic.axes:
+            if ax.get_title():
+                ax.set_title(ax.get_title(), y=None)  # None: placed automatically, clear of decorations
+        assert png_bytes(fixed, dpi=60)[0] == png_bytes(automatic, dpi=60)[0]

@@ -46,9 +46,10 @@ def convergence_figure(tables: Mapping[str, Table], *, mu_tasks: Sequence[int] =
     # A fixed layout (no tight or constrained layout): each of those costs extra draw passes.
     fig = _figure(figsize=(15, 4))
     axes = fig.subplots(1, 3, gridspec_kw=dict(left=0.055, right=0.99, bottom=0.13, top=0.92, wspace=0.18))
-    axes[0].set(title=r"(a) $\|\lambda_t - \lambda^*\|_2$", xlabel="t (demonstrations)")
-    axes[1].set(title=r"(b) $\|\mu^{\pi_t,s} - \mu^{\pi^*,s}\|_2$ per task", xlabel="t (demonstrations)")
-    axes[2].set(title=r"(c) $|\mu^{\pi_t,s}_f - \mu^{\pi^*,s}_f|$ per feature", xlabel="t (demonstrations)")
+    for ax, title in zip(axes, (r"(a) $\|\lambda_t - \lambda^*\|_2$", r"(b) $\|\mu^{\pi_t,s} - \mu^{\pi^*,s}\|_2$ per task",
+                                r"(c) $|\mu^{\pi_t,s}_f - \mu^{\pi^*,s}_f|$ per feature")):
+        _title(ax, title)
+        ax.set_xlabel("t (demonstrations)")
     for ax in axes:
         ax.set_yscale("log")
         # No minor ticks: a log axis makes ~40 of them per panel, and creating tick artists was
@@ -90,10 +91,17 @@ def curriculum_figure(task_tables: Mapping[str, np.ndarray], num_tasks: int = 8)
         im = ax.imshow(share, aspect="auto", origin="lower", cmap="Blues", vmin=0, vmax=1,
                        extent=(0.5, share.shape[1] + 0.5, -0.5, num_tasks - 0.5), interpolation="nearest")
         ticks = range(0, num_tasks, max(1, num_tasks // 16))  # at most ~16 labels (Taxi has 300 tasks)
-        ax.set(title=label, xlabel="t (demonstrations)", ylabel="task picked", yticks=ticks,
-               yticklabels=[f"T{k}" for k in ticks])
+        _title(ax, label)
+        ax.set(xlabel="t (demonstrations)", ylabel="task picked", yticks=ticks, yticklabels=[f"T{k}" for k in ticks])
     fig.colorbar(im, ax=axes, label="share of runs", fraction=0.04 if n > 1 else 0.06, pad=0.02)
     return fig
+
+
+def _title(ax, text: str) -> None:
+    # y=1.0 is where matplotlib's automatic placement puts it (nothing is drawn above these axes;
+    # the PNG is byte-identical), without the layout pass over every tick label that placement
+    # makes (0.05 s of the convergence figure).
+    ax.set_title(text, y=1.0)
 
 
 def _figure(figsize: tuple[float, float]) -> Figure:
