@@ -485,3 +485,21 @@ def test_an_interrupted_run_on_a_world_with_cycles_resumes_to_identical_metrics(
         assert "V" in state["learner"]  # the warm start travels
         runner.run(cfg([f"resume={cut}"]), str(cut), overrides=[f"resume={cut}"])
         assert (cut / "metrics.csv").read_bytes() == (full / "metrics.csv").read_bytes()
+
+
+def test_a_gymnasium_world_that_cannot_be_made_or_has_no_table_is_refused_naming_env_id(tmp_path, monkeypatch):
+    pytest.importorskip("gymnasium")
+    with pytest.raises(ConfigError, match=r"^env.id='Nope-v9' is invalid; expected an id gymnasium.make accepts"):
+        load_config({"env": {"name": "gym", "id": "Nope-v9"}})
+    with pytest.raises(ConfigError, match=r"^env.id='CartPole-v1' is invalid; expected a toy-text environment with a "
+                                          r"transition table env.unwrapped.P"):
+        load_config({"env": {"name": "gym", "id": "CartPole-v1"}})
+    np.save(tmp_path / "phi.npy", np.ones((5, 2)))
+    with pytest.raises(ConfigError, match=r"^env.features=.* expected an \(S, d\) array with S = 16 \(the states of "
+                                          r"FrozenLake-v1\)"):
+        load_config({"env": {"name": "gym", "id": "FrozenLake-v1", "features": str(tmp_path / "phi.npy")}})
+    with pytest.raises(ConfigError, match=r"^env.tasks\[0\]=\[16\] is invalid; expected state indices in 0..15"):
+        load_config({"env": {"name": "gym", "id": "FrozenLake-v1", "tasks": [[16]]}})
+    monkeypatch.setitem(sys.modules, "gymnasium", None)  # not installed: the install hint, not a failed make
+    with pytest.raises(ConfigError, match=r"env=gym needs gymnasium, which is not installed"):
+        load_config({"env": {"name": "gym", "id": "FrozenLake-v1"}})

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..checks import ConfigError, fail, integer, number, opt, optional
 from ..config import IMPLIED, EnvConfig, register_env
-from .tabular_config import TABULAR_IMPLIED, _check_tasks, _max_norm, _path, _tasks, features_file, required
+from .tabular_config import TABULAR_IMPLIED, _max_norm, _path, _tasks, check_states, features_file, made_env, required
 
 __all__ = ["SealsEnvConfig"]
 
@@ -42,23 +42,18 @@ class SealsEnvConfig(EnvConfig):
 
     def _env(self) -> Any:
         """The environment (made once, to read its tables at check time)."""
-        env = self.__dict__.get("_made")
-        if env is not None:
-            return env
-        from .seals_env import SEALS_HINT, make_seals
+        def make() -> Any:
+            from .seals_env import SEALS_HINT, make_seals
 
-        try:
-            env = make_seals(self.id)
-        except ImportError:
-            raise ConfigError(SEALS_HINT) from None
-        except Exception as err:  # gymnasium raises its own error types for unknown ids
-            msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-            fail("env.id", self.id, f"a registered seals tabular environment id, e.g. seals/CliffWorld7x4-v0 ({msg})")
-        if not hasattr(env.unwrapped, "transition_matrix"):
-            fail("env.id", self.id, "a seals tabular environment (one with a transition_matrix: seals/CliffWorld7x4-v0, "
-                  "seals/Random-v0, seals/Branching-v0, ...)")
-        self.__dict__["_made"] = env
-        return env
+            try:
+                return make_seals(self.id)
+            except ImportError:
+                raise ConfigError(SEALS_HINT) from None
+
+        return made_env(self, make, accepts="a registered seals tabular environment id, e.g. seals/CliffWorld7x4-v0",
+                        table="transition_matrix",
+                        tabular="a seals tabular environment (one with a transition_matrix: seals/CliffWorld7x4-v0, "
+                                "seals/Random-v0, seals/Branching-v0, ...)")
 
     def _features(self) -> np.ndarray | None:
         return features_file(self)
@@ -74,11 +69,7 @@ class SealsEnvConfig(EnvConfig):
         return int(np.asarray(self._env().unwrapped.transition_matrix).shape[0])
 
     def check(self) -> None:
-        S = self._num_states()
-        phi = self._features()
-        if phi is not None and phi.shape[0] != S:
-            fail("env.features", self.features, f"an (S, d) array with S = {S} (the states of {self.id})")
-        _check_tasks(self.tasks, S)
+        check_states(self, self._num_states())
         unwrapped = self._env().unwrapped
         if self.horizon is None and getattr(unwrapped, "horizon", None) is None and \
                 getattr(self._env().spec, "max_episode_steps", None) is None:

@@ -23,7 +23,7 @@ import math
 import zipfile
 import zlib
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -106,6 +106,35 @@ def features_file(cfg: EnvConfig) -> np.ndarray | None:
             fail("env.features", cfg.features, "a numeric .npy array of shape (S, d)")
         cfg.__dict__["_phi"] = cached
     return cached
+
+
+def made_env(cfg: EnvConfig, make: Callable[[], Any], *, accepts: str, table: str, tabular: str) -> Any:
+    """``cfg``'s environment, made by ``make()`` once and kept on ``cfg`` (it is read again at
+    check time). An error of ``make`` (other than a :class:`ConfigError`, e.g. a missing
+    package's hint) is ``env.id``'s, expecting ``accepts``; an environment without
+    ``env.unwrapped.<table>`` is refused expecting ``tabular``."""
+    env = cfg.__dict__.get("_made")
+    if env is not None:
+        return env
+    try:
+        env = make()
+    except ConfigError:
+        raise
+    except Exception as err:  # gymnasium raises its own error types for unknown ids and arguments
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        fail("env.id", cfg.id, f"{accepts} ({msg})")
+    if not hasattr(env.unwrapped, table):
+        fail("env.id", cfg.id, tabular)
+    cfg.__dict__["_made"] = env
+    return env
+
+
+def check_states(cfg: EnvConfig, num_states: int) -> None:
+    """``env.features`` has a row per state and ``env.tasks`` names states that exist."""
+    phi = features_file(cfg)
+    if phi is not None and phi.shape[0] != num_states:
+        fail("env.features", cfg.features, f"an (S, d) array with S = {num_states} (the states of {cfg.id})")
+    _check_tasks(cfg.tasks, num_states)
 
 
 def _max_norm(phi: np.ndarray) -> float:
@@ -259,23 +288,16 @@ class GymEnvConfig(EnvConfig):
 
     def _env(self) -> Any:
         """The environment (made once, to read its tables at check time)."""
-        env = self.__dict__.get("_made")
-        if env is not None:
-            return env
-        try:
-            import gymnasium
-        except ImportError:
-            raise ConfigError(GYM_INSTALL_HINT) from None
-        try:
-            env = gymnasium.make(self.id, **(self.make_kwargs or {}))
-        except Exception as err:  # gymnasium raises its own error types for unknown ids and arguments
-            msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-            fail("env.id", self.id, f"an id gymnasium.make accepts with env.make_kwargs={self.make_kwargs or {}} ({msg})")
-        if not hasattr(env.unwrapped, "P"):
-            fail("env.id", self.id, "a toy-text environment with a transition table env.unwrapped.P "
-                  "(FrozenLake-v1, CliffWalking-v1, Taxi-v3, ...)")
-        self.__dict__["_made"] = env
-        return env
+        def make() -> Any:
+            try:
+                import gymnasium
+            except ImportError:
+                raise ConfigError(GYM_INSTALL_HINT) from None
+            return gymnasium.make(self.id, **(self.make_kwargs or {}))
+
+        return made_env(self, make, accepts=f"an id gymnasium.make accepts with env.make_kwargs={self.make_kwargs or {}}",
+                        table="P", tabular="a toy-text environment with a transition table env.unwrapped.P "
+                                           "(FrozenLake-v1, CliffWalking-v1, Taxi-v3, ...)")
 
     def _features(self) -> np.ndarray | None:
         return features_file(self)
@@ -284,11 +306,7 @@ class GymEnvConfig(EnvConfig):
         return len(self._env().unwrapped.P)
 
     def check(self) -> None:
-        S = self._num_states()
-        phi = self._features()
-        if phi is not None and phi.shape[0] != S:
-            fail("env.features", self.features, f"an (S, d) array with S = {S} (the states of {self.id})")
-        _check_tasks(self.tasks, S)
+        check_states(self, self._num_states())
 
     def num_tasks(self) -> int | None:
         if self.tasks is not None:
