@@ -92,10 +92,6 @@ class FigureDrawer:
 
         return result
 
-    def draw(self, requests: Sequence[Mapping[str, Any]]) -> list[tuple[int, int]]:
-        """Write every request's PNG; returns each one's ``(width, height)`` in request order."""
-        return self.submit(requests)()
-
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
