@@ -42,7 +42,8 @@ __all__ = [
     "Learner", "SequentialMCEIRL", "NeuralMCEIRL", "PolicyStats", "policy_stats", "project_ball", "learning_rate",
     "check_rate", "SCHEDULES", "OPTIMIZERS", "FIT_OPTIMIZERS", "batch_mce_irl", "batch_mce_irl_lbfgs",
     "batch_mce_irl_newton", "batch_mce_irl_damped", "projected_ascent",
-    "mce_log_likelihood", "dual_objective", "batch_fit", "maximise", "Maximised", "autograd_loss", "STOPS", "adam_step", "pretrain", "expert_samples",
+    "mce_log_likelihood", "dual_objective", "batch_fit", "maximise", "Maximised", "autograd_loss", "STOPS",
+    "adam_step", "pretrain", "expert_samples",
     "pretrain_linear", "pretrain_neural", "batch_groups", "refresh_together", "LBFGS_OPTIONS", "LinearWarmStart",
     "extrapolate_values", "BATCH_METHODS", "FitDiverged", "FiniteHorizonMCEIRL", "finite_horizon_stats",
 ]
@@ -828,7 +829,7 @@ class Maximised:
     """What :func:`maximise` returns."""
 
     params: Tensor  #: ``theta0``'s shape: the last iterate (detached)
-    history: list  #: one row per point evaluated along the way: ``{"iteration": k, **row}``
+    history: list  #: one row per iterate (line-search trials have none): ``{"iteration": k, **row}``
     converged: bool  #: every run's gradient norm reached ``tol``
     iterations: int  #: optimiser steps taken
     stopped: str  #: one of :data:`STOPS`
