@@ -105,3 +105,27 @@ def test_teaching_benchmark_runs_cold_and_warm_and_they_agree():
     assert [r["method"] for r in rows] == ["cold", "warm"]
     assert all(r["loop"] > 0 and r["peak"] > 2**20 for r in rows)
     assert rows[0]["diff"] < 1e-8
+
+
+def test_cli_benchmark_times_round_robin_and_reports_runs_above_the_floor(capsys, monkeypatch):
+    """Each repeat times every command once, floor first; "above import torch" is the median of the
+    differences within a repeat, not the difference of the medians."""
+    sys.path.insert(0, ROOT)
+    try:
+        from benchmarks import cli
+    finally:
+        sys.path.remove(ROOT)
+    order, clock = [], iter([1.0, 3.0, 10.0, 11.0, 2.0, 6.0])  # repeat 1: floor 1, run 3 (and so on)
+
+    def timed(args, *, root, repeats=1, cpu=None):
+        order.append(args[-1])
+        cpu.append(0.5)
+        return [next(clock)]
+
+    monkeypatch.setattr(cli, "time_command", timed)
+    cli.main(["--repeats", "3", "--only", "import torch (floor)", "logging.figures=false"])
+    out = capsys.readouterr().out
+    assert order == ["import torch", "logging.figures=false"] * 3
+    # differences 2, 1, 4: median 2 (the medians' difference would be 6 - 2 = 4)
+    assert "`train.py teacher=assistive logging.figures=false` is 2.00 s above `import torch` (median of the 3 " \
+           "differences within a repeat; min 1.00, max 4.00)" in out

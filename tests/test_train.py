@@ -204,3 +204,12 @@ def test_figure_titles_sit_where_matplotlibs_automatic_placement_puts_them(tmp_p
             if ax.get_title():
                 ax.set_title(ax.get_title(), y=None)  # None: placed automatically, clear of decorations
         assert png_bytes(fixed, dpi=60)[0] == png_bytes(automatic, dpi=60)[0]
+
+
+def test_the_figure_workers_warm_up_leaves_the_figures_as_they_were(tmp_path):
+    from torch_aitl.app.plots import draw, warm_up
+
+    before = [Path(r["path"]).read_bytes() for r in _figure_requests(tmp_path) if draw(r)]
+    warm_up()  # what the worker runs while the run teaches (matplotlib's public mathtext parser)
+    after = [Path(r["path"]).read_bytes() for r in _figure_requests(tmp_path) if draw(r)]
+    assert before == after and all(b[:8] == b"\x89PNG\r\n\x1a\n" for b in after)

@@ -155,7 +155,7 @@ class Job:
         summary = self.summary
         self.log.close()
         if self.figures:
-            self.start_figures()  # started with the last checkpoint, unless that was an earlier process's
+            self.start_figures()  # a no-op: the last checkpoint started them (kept so that a finish never skips them)
             self.drawing()  # the PNG files and their TensorBoard images are written
         summary.update({
             "wall_seconds": self.wall0 + time.perf_counter() - self.started,
